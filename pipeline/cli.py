@@ -1,0 +1,147 @@
+"""The ``pipeline`` command (SPEC section 7).
+
+Exit status: 0 on success, 2 on bad input or bad arguments (one line on stderr naming
+the file, the variable and what is wrong, no traceback), 1 on an internal failure.
+Each sub-command is a thin adapter: the work lives in the stage modules, imported
+only when their command runs so that ``pipeline scenes`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cfd.errors import BadInput, SolverFailure
+
+PROBE_SETS = ("heights8", "heights6", "heights4", "heights2", "random640")
+RESULTS = Path("results")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with bad arguments reported as one line and exit status 2."""
+
+    def error(self, message: str) -> None:  # noqa: D401 - argparse's hook
+        raise BadInput(f"{self.prog}: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="pipeline", description="Granular-flow reconstruction with PINNs.")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    commands.add_parser("scenes", help="list the scenes and the effects each switches on")
+
+    run = commands.add_parser("run", help="run one stage, or all of them")
+    stages = run.add_subparsers(dest="stage", required=True, parser_class=_Parser)
+
+    def common(stage: argparse.ArgumentParser) -> None:
+        stage.add_argument("--scene", default="pipe", help="built-in scene name or TOML path (default: pipe)")
+        stage.add_argument("--out", type=Path, default=RESULTS, help="results directory (default: results)")
+
+    cfd = stages.add_parser("cfd", help="CFD reference -> results/reference/<scene>.nc")
+    common(cfd)
+    cfd.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+
+    sample = stages.add_parser("sample", help="probe data -> results/<scene>/<probes>/probes.nc")
+    common(sample)
+    sample.add_argument("--reference", type=Path, help="field file to sample (default: the scene's reference)")
+    sample.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+    sample.add_argument("--seed", type=int, default=0)
+    sample.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise per variable")
+
+    train = stages.add_parser("train", help="PINN -> reconstruction.nc and model.h5")
+    common(train)
+    train.add_argument("--reference", type=Path)
+    train.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+    train.add_argument("--budget", default="default", help="training preset and length")
+    train.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    train.add_argument("--resume", action="store_true")
+
+    score = stages.add_parser("score", help="L2 errors -> scores.json")
+    common(score)
+    score.add_argument("--reference", type=Path)
+    score.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+
+    report = stages.add_parser("report", help="figures and results/<scene>/report.md")
+    common(report)
+    report.add_argument("--reference", type=Path)
+    report.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+
+    run_all = stages.add_parser("all", help="every stage that is not up to date")
+    common(run_all)
+    run_all.add_argument("--reference", type=Path)
+    run_all.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+    run_all.add_argument("--budget", default="default")
+    run_all.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    run_all.add_argument("--seed", type=int, default=0)
+    run_all.add_argument("--noise", type=float, default=0.0)
+
+    check = commands.add_parser("check", help="validate an external field file")
+    check.add_argument("file", type=Path)
+    check.add_argument("--var", action="append", default=[], metavar="NAME=SOURCE",
+                       help="map a contract variable to the file's name, e.g. eps_s=EP_S")
+
+    study = commands.add_parser("study", help="sparsity or cost studies")
+    study.add_argument("kind", choices=("sparsity", "cost"))
+    study.add_argument("--scheduler", help="address of a distributed scheduler")
+    study.add_argument("--workers", type=int, default=1)
+    study.add_argument("--out", type=Path, default=RESULTS)
+
+    bench = commands.add_parser("bench", help="benchmarks that print figures")
+    bench.add_argument("target", choices=("pinn", "cfd"))
+    bench.add_argument("--points", type=int, default=4096)
+    bench.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    return parser
+
+
+def _list_scenes() -> int:
+    from cfd.scene import builtin_scene_names, load_scene
+
+    for name in builtin_scene_names():
+        scene = load_scene(name)
+        grid = f"{scene.grid.nx}x{scene.grid.nz}"
+        print(f"{name:<24} {grid:>8}  effects: {', '.join(scene.effects.names()) or 'none'}")
+    return 0
+
+
+def dispatch(args: argparse.Namespace) -> int:
+    if args.command == "scenes":
+        return _list_scenes()
+    if args.command == "run" and args.stage == "cfd":
+        from pipeline import cfd_stage
+
+        return cfd_stage.main(args)
+    if args.command == "run" and args.stage == "train":
+        from pipeline import train_stage
+
+        return train_stage.main(args)
+    if args.command == "bench" and args.target == "pinn":
+        from pipeline import bench
+
+        return bench.pinn_main(args)
+    if args.command == "bench" and args.target == "cfd":
+        from pipeline import cfd_stage
+
+        return cfd_stage.bench_main(args)
+    from pipeline import stages
+
+    return stages.main(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return dispatch(args)
+    except BadInput as error:
+        print(f"pipeline: error: {error}", file=sys.stderr)
+        return 2
+    except SolverFailure as error:
+        print(f"pipeline: solver failed: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pipeline: interrupted; rerun with --resume to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
