@@ -10,7 +10,10 @@ centres in metres, strictly increasing), data variables ``u_x``, ``u_z`` (m s-1)
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
+import json
 import os
+import re
 import tempfile
 from importlib import metadata
 from pathlib import Path
@@ -161,15 +164,34 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
 
 
 def open_dataset(path: str | Path) -> xr.Dataset:
-    """Open a NetCDF file fully into memory; an unreadable file is a :class:`BadInput`."""
+    """Open a NetCDF file fully into memory; an unreadable or truncated file is a
+    :class:`BadInput`. Values are read as stored (no CF decoding of times), so that a
+    file from another solver is never silently reinterpreted."""
     path = Path(path)
     if not path.is_file():
         raise BadInput(f"{path}: file not found")
     try:
-        with xr.open_dataset(path, engine="netcdf4") as dataset:
+        with xr.open_dataset(path, engine="netcdf4", decode_times=False) as dataset:
             return dataset.load()
-    except (OSError, ValueError, RuntimeError) as error:
-        raise BadInput(f"{path}: not a readable NetCDF file ({error})") from None
+    except Exception as error:  # netCDF4 raises OSError, RuntimeError, KeyError, ...
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise BadInput(f"{path}: not a readable NetCDF file, or a truncated one ({reason})") from None
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes: the provenance key of what is made from it."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def settings_sha256(**parts) -> str:
+    """SHA-256 of a stage's inputs and settings (file hashes, numbers, names), in a
+    canonical JSON form, so that equal settings give equal keys on every machine."""
+    text = json.dumps(parts, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def read_field(path: str | Path) -> xr.Dataset:
@@ -213,3 +235,491 @@ def validate_field(dataset: xr.Dataset, origin: str, eps_max: float = 0.63) -> N
                        f"got [{eps.min():.4g}, {eps.max():.4g}]")
     if dataset["theta_s"].values.min() < 0.0:
         raise BadInput(f"{origin}: variable 'theta_s' is negative (min {dataset['theta_s'].values.min():.4g})")
+
+
+# ---------------------------------------------------------------------------------
+# Units: what a file may say, and the factor that brings it to SI.
+# ---------------------------------------------------------------------------------
+
+#: Base units a unit string may be built from: name -> (SI factor, (length, time, mass)).
+_BASE_UNITS = {
+    "m": (1.0, (1, 0, 0)), "metre": (1.0, (1, 0, 0)), "meter": (1.0, (1, 0, 0)),
+    "metres": (1.0, (1, 0, 0)), "meters": (1.0, (1, 0, 0)),
+    "cm": (1e-2, (1, 0, 0)), "centimetre": (1e-2, (1, 0, 0)), "centimeter": (1e-2, (1, 0, 0)),
+    "centimetres": (1e-2, (1, 0, 0)), "centimeters": (1e-2, (1, 0, 0)),
+    "mm": (1e-3, (1, 0, 0)), "millimetre": (1e-3, (1, 0, 0)), "millimeter": (1e-3, (1, 0, 0)),
+    "millimetres": (1e-3, (1, 0, 0)), "millimeters": (1e-3, (1, 0, 0)),
+    "s": (1.0, (0, 1, 0)), "sec": (1.0, (0, 1, 0)), "second": (1.0, (0, 1, 0)),
+    "seconds": (1.0, (0, 1, 0)),
+    "kg": (1.0, (0, 0, 1)), "g": (1e-3, (0, 0, 1)),
+    "J": (1.0, (2, -2, 1)),
+}
+#: Spellings of a pure number; the factor brings it to a fraction.
+_DIMENSIONLESS = {"1": 1.0, "-": 1.0, "": 1.0, "none": 1.0, "dimensionless": 1.0,
+                  "fraction": 1.0, "%": 1e-2, "percent": 1e-2}
+#: The dimension (length, time, mass) each contract quantity must have.
+_DIMENSIONS = {"m": (1, 0, 0), "m s-1": (1, -1, 0), "m2 s-2": (2, -2, 0), "1": (0, 0, 0)}
+_UNIT_TOKEN = re.compile(r"^([A-Za-z]+)(?:\^|\*\*)?(\(?[-+]?\d+\)?)?$")
+
+
+def si_factor(units: str, expected: str) -> float | None:
+    """The factor that brings a value in ``units`` to the contract's ``expected`` SI
+    units (one of "m", "m s-1", "m2 s-2", "1"), or None when ``units`` cannot be read
+    or has another dimension.
+
+    Accepts UDUNITS-style products and quotients: "cm", "m/s", "cm s-1", "m s^-1",
+    "m2 s-2", "m^2/s^2", "(m/s)^2", "J/kg", "mm", "%".
+    """
+    text = units.strip()
+    if expected == "1":
+        if text.lower() in _DIMENSIONLESS:
+            return _DIMENSIONLESS[text.lower()]
+        if text in ("m3 m-3", "m3/m3", "m^3/m^3"):
+            return 1.0
+        return None
+    squared = re.fullmatch(r"\(\s*(.+?)\s*\)\s*(?:\^|\*\*)?\s*2", text)
+    if squared:
+        inner = _parse_units(squared.group(1))
+        parsed = None if inner is None else (inner[0] ** 2, tuple(2 * d for d in inner[1]))
+    else:
+        parsed = _parse_units(text)
+    if parsed is None or parsed[1] != _DIMENSIONS[expected]:
+        return None
+    return parsed[0]
+
+
+def _parse_units(text: str) -> tuple[float, tuple[int, int, int]] | None:
+    """A product of powers of base units, with at most one '/', to (factor, dimension)."""
+    numerator, slash, denominator = text.replace("**", "^").partition("/")
+    if "/" in denominator:
+        return None
+    factor, dims = 1.0, [0, 0, 0]
+    for part, sign in ((numerator, 1), (denominator, -1)):
+        tokens = [t for t in re.split(r"[\s.*·]+", part.strip()) if t]
+        if sign == -1 and slash and not tokens:
+            return None
+        for token in tokens:
+            match = _UNIT_TOKEN.match(token)
+            if not match or match.group(1) not in _BASE_UNITS:
+                return None
+            power = sign * int(match.group(2).strip("()")) if match.group(2) else sign
+            base_factor, base_dims = _BASE_UNITS[match.group(1)]
+            factor *= base_factor ** power
+            for axis in range(3):
+                dims[axis] += power * base_dims[axis]
+    if not numerator.strip():
+        return None
+    return factor, tuple(dims)
+
+
+# ---------------------------------------------------------------------------------
+# External field files: aliases, a user's name map, any dimension order, any strictly
+# monotone rectilinear grid, units converted; the result is a SPEC section 6 Dataset.
+# ---------------------------------------------------------------------------------
+
+#: Names other solvers use for each contract quantity, matched case-insensitively,
+#: best first. MFIX: EP_S/EP_G, U_S1 (x), V_S1 (y), W_S1 (z), THETA_M1; OpenFOAM
+#: (twoPhaseEulerFoam, multiphaseEulerFoam): alpha.particles, U.particles, Theta.particles.
+ALIASES = {
+    "u_x": ("u_x", "ux", "u_s_x", "us_x", "U_S1", "U_s", "Ux.particles", "U.particles_x",
+            "U_particles_x", "U.particles_0", "Ux_s", "U_solid_x", "U.solid_x", "Us_x"),
+    "u_z": ("u_z", "uz", "u_s_z", "us_z", "W_S1", "V_S1", "Uz.particles", "U.particles_z",
+            "U_particles_z", "Uy.particles", "U.particles_y", "U_particles_y", "Uz_s", "Uy_s",
+            "U_solid_z", "U.solid_z", "U_solid_y", "U.solid_y", "Us_z", "Us_y"),
+    "eps_s": ("eps_s", "epsilon_s", "EP_S", "EP_S1", "ROP_S_fraction", "alpha.particles",
+              "alpha_particles", "alpha.solid", "alpha.solids", "alpha_s", "alpha.sand",
+              "solid_fraction", "solids_volume_fraction", "volume_fraction"),
+    "theta_s": ("theta_s", "THETA_M1", "Theta_M1", "theta_m1", "Theta.particles",
+                "Theta_particles", "Theta.solid", "Theta.solids", "Theta_s", "Theta",
+                "granular_temperature"),
+}
+#: Gas-fraction names: eps_s = 1 - eps_g when no solid fraction is stored.
+GAS_FRACTION_ALIASES = ("eps_g", "EP_G", "alpha.air", "alpha.gas", "alpha_g", "alpha_air",
+                        "void_fraction", "voidage")
+#: Solid-velocity vectors with a component dimension: u_x is component 0, u_z the
+#: component along the file's axial coordinate (1 for y, 2 for z).
+VECTOR_ALIASES = ("U.particles", "U_particles", "U.solid", "U.solids", "U_s", "Us", "U_S")
+VECTOR_DIMENSIONS = ("component", "components", "vector", "cmpt", "dim", "comp", "nComponents")
+#: Coordinate names: x across the channel; z (or y, in planar x-y files) along it.
+X_ALIASES = ("x", "X", "xc", "x_c", "x_centre", "x_center", "cell_x", "Cx", "ccx", "r", "radial")
+Z_ALIASES = ("z", "Z", "zc", "z_c", "z_centre", "z_center", "cell_z", "y", "Y", "yc", "y_c",
+             "cell_y", "Cy", "ccy", "axial", "height")
+_Y_NAMES = {"y", "yc", "y_c", "cell_y", "cy", "ccy"}
+
+#: A user's --var SOURCE may be ``NAME``, ``1-NAME`` (a complement, e.g. eps_s=1-EP_G) or
+#: ``NAME[i]`` (component i of a vector variable).
+_SOURCE = re.compile(r"^\s*(?P<complement>1\s*-\s*)?(?P<name>[^\[\]]+?)\s*(?:\[(?P<index>\d+)\])?\s*$")
+
+
+def parse_name_map(pairs: list[str] | tuple[str, ...] | None, origin: str = "--var") -> dict[str, str]:
+    """``["eps_s=EP_S", "u_z=V_S1"]`` to ``{"eps_s": "EP_S", "u_z": "V_S1"}``; the
+    names on the left must be contract quantities or the coordinates x and z."""
+    mapping: dict[str, str] = {}
+    allowed = (*PRIMARY, X, Z)
+    for pair in pairs or ():
+        name, sep, source = pair.partition("=")
+        name, source = name.strip(), source.strip()
+        if not sep or not name or not source:
+            raise BadInput(f"{origin} {pair!r}: expected NAME=SOURCE, e.g. eps_s=EP_S")
+        if name not in allowed:
+            raise BadInput(f"{origin} {pair!r}: '{name}' is not one of {', '.join(allowed)}")
+        if name in mapping:
+            raise BadInput(f"{origin} {pair!r}: '{name}' is mapped twice")
+        mapping[name] = source
+    return mapping
+
+
+def _find(dataset: xr.Dataset, names) -> str | None:
+    """The first of ``names`` the dataset holds (variables or coordinates), ignoring case."""
+    held = {str(key).lower(): str(key) for key in dataset.variables}
+    for name in names:
+        if name in dataset.variables:
+            return name
+        if name.lower() in held:
+            return held[name.lower()]
+    return None
+
+
+def _units_of(variable: xr.DataArray) -> str | None:
+    units = variable.attrs.get("units", variable.attrs.get("unit", variable.attrs.get("Units")))
+    return None if units is None else str(units)
+
+
+def _to_si(values: np.ndarray, variable: xr.DataArray, expected: str, origin: str, label: str
+           ) -> tuple[np.ndarray, str]:
+    """Convert ``values`` to the contract's units; a missing or unreadable unit on a
+    dimensional quantity is an error (MFIX writes CGS, so a bare number is ambiguous)."""
+    units = _units_of(variable)
+    if units is None:
+        if expected == "1":
+            return values, "1 (no units attribute; a fraction assumed)"
+        raise BadInput(f"{origin}: variable {label} has no 'units' attribute "
+                       f"(expected {expected!r} or a convertible unit such as cm or cm s-1)")
+    factor = si_factor(units, expected)
+    if factor is None:
+        raise BadInput(f"{origin}: variable {label} has unknown units {units!r} "
+                       f"(expected {expected!r} or a convertible unit)")
+    note = units if factor == 1.0 else f"{units} -> {expected} (x {factor:g})"
+    return values * factor, note
+
+
+def _spatial_dims(variable: xr.DataArray, origin: str, label: str, component_dim: str | None) -> tuple:
+    """The variable's dims with length-1 dims and the vector component dim dropped; two
+    are needed."""
+    dims = tuple(d for d in variable.dims if d != component_dim and variable.sizes[d] > 1)
+    if len(dims) != 2:
+        raise BadInput(f"{origin}: variable {label} has dims {tuple(variable.dims)} "
+                       f"{tuple(variable.shape)}; need a 2-D field (z, x) "
+                       f"(length-1 dims are dropped)")
+    return dims
+
+
+def _component_dim(variable: xr.DataArray) -> str | None:
+    for dim in variable.dims:
+        if str(dim) in VECTOR_DIMENSIONS or (str(dim).lower() in {d.lower() for d in VECTOR_DIMENSIONS}):
+            return dim
+    sized = [d for d in variable.dims if variable.sizes[d] in (2, 3)]
+    return sized[-1] if variable.ndim == 3 and len(sized) == 1 else None
+
+
+class _Source:
+    """Where one contract quantity comes from in a file: a variable, perhaps its
+    complement (eps_s = 1 - eps_g) or one component of a vector."""
+
+    def __init__(self, name: str, complement: bool = False, component: int | str | None = None,
+                 how: str = ""):
+        self.name, self.complement, self.component, self.how = name, complement, component, how
+
+    def describe(self) -> str:
+        text = f"1 - {self.name}" if self.complement else self.name
+        if self.component is not None:
+            text += f"[{self.component}]"
+        return text + (f" ({self.how})" if self.how else "")
+
+
+def _resolve_sources(dataset: xr.Dataset, origin: str, name_map: dict[str, str]) -> dict[str, _Source]:
+    sources: dict[str, _Source] = {}
+    for quantity in PRIMARY:
+        if quantity in name_map:
+            match = _SOURCE.match(name_map[quantity])
+            if not match:
+                raise BadInput(f"{origin}: --var {quantity}={name_map[quantity]}: cannot read the source")
+            held = _find(dataset, [match.group("name")])
+            if held is None:
+                raise BadInput(f"{origin}: variable '{match.group('name')}' (given by --var "
+                               f"{quantity}={name_map[quantity]}) is missing; the file has "
+                               f"{', '.join(map(str, dataset.data_vars)) or 'no variables'}")
+            index = match.group("index")
+            sources[quantity] = _Source(held, bool(match.group("complement")),
+                                        None if index is None else int(index), "from --var")
+            continue
+        held = _find(dataset, ALIASES[quantity])
+        if held is not None:
+            sources[quantity] = _Source(held)
+            continue
+        if quantity == "eps_s":
+            gas = _find(dataset, GAS_FRACTION_ALIASES)
+            if gas is not None:
+                sources[quantity] = _Source(gas, complement=True, how="eps_s = 1 - gas fraction")
+                continue
+        if quantity in ("u_x", "u_z"):
+            vector = _find(dataset, VECTOR_ALIASES)
+            if vector is not None and _component_dim(dataset[vector]) is not None:
+                sources[quantity] = _Source(vector, component="x" if quantity == "u_x" else "axial",
+                                            how="vector component")
+                continue
+        looked = ", ".join(ALIASES[quantity][:6])
+        extra = " or 1 - EP_G" if quantity == "eps_s" else ""
+        raise BadInput(f"{origin}: variable '{quantity}' is missing (looked for {looked}, ...{extra}; "
+                       f"map it with --var {quantity}=NAME)")
+    return sources
+
+
+def _coordinate_for(dataset: xr.Dataset, dim: str, origin: str, name_map: dict[str, str],
+                    spatial: tuple) -> tuple[str, str]:
+    """The coordinate variable along ``dim`` and whether it is x or z."""
+    for axis in (X, Z):
+        if axis in name_map:
+            held = _find(dataset, [name_map[axis]])
+            if held is None:
+                raise BadInput(f"{origin}: coordinate '{name_map[axis]}' (given by --var "
+                               f"{axis}={name_map[axis]}) is missing")
+            if dim in dataset[held].dims:
+                return held, axis
+    candidates = []
+    if dim in dataset.variables:
+        candidates.append(str(dim))
+    for name, variable in dataset.variables.items():
+        if str(name) != str(dim) and dim in variable.dims and str(name).lower() in (
+                {a.lower() for a in X_ALIASES + Z_ALIASES}):
+            candidates.append(str(name))
+    for name in candidates:
+        variable = dataset[name]
+        lowered = {name.lower(), str(dim).lower()}
+        axis = X if lowered & {a.lower() for a in X_ALIASES} else (
+            Z if lowered & {a.lower() for a in Z_ALIASES} else None)
+        if axis is None:
+            continue
+        if variable.ndim == 1:
+            return name, axis
+        if variable.ndim == 2 and set(variable.dims) <= set(spatial) and _main_dim(variable) == dim:
+            return name, axis
+    raise BadInput(f"{origin}: coordinate for dimension '{dim}' is missing or has an unknown name "
+                   f"(expected one of x, z, y; map it with --var x=NAME or --var z=NAME)")
+
+
+def _main_dim(variable: xr.DataArray):
+    """The dim along which a 2-D coordinate varies most (its axis, on a rectilinear grid)."""
+    values = np.asarray(variable.values, dtype=np.float64)
+    spread = [np.nanmean(np.abs(np.diff(values, axis=axis))) if values.shape[axis] > 1 else 0.0
+              for axis in range(2)]
+    return variable.dims[int(np.argmax(spread))]
+
+
+def _coordinate_values(dataset: xr.Dataset, name: str, dim: str, origin: str) -> np.ndarray:
+    """1-D values of a coordinate along ``dim``; a 2-D coordinate must be rectilinear."""
+    variable = dataset[name]
+    if variable.ndim == 1:
+        if variable.dims != (dim,):
+            raise BadInput(f"{origin}: coordinate '{name}' lies along {variable.dims}, not along "
+                           f"the data dimension '{dim}' (mismatched coordinates)")
+        values = np.asarray(variable.values, dtype=np.float64)
+    else:
+        other = [d for d in variable.dims if d != dim][0]
+        array = variable.transpose(dim, other).values.astype(np.float64)
+        if not np.allclose(array, array[:, :1], rtol=1e-9, atol=1e-12 * max(1.0, np.abs(array).max())):
+            raise BadInput(f"{origin}: coordinate '{name}' varies along '{other}' too: the grid is "
+                           f"not rectilinear")
+        values = array[:, 0]
+    if not np.all(np.isfinite(values)):
+        raise BadInput(f"{origin}: coordinate '{name}' has NaN or inf values")
+    steps = np.diff(values)
+    if not (np.all(steps > 0) or np.all(steps < 0)):
+        raise BadInput(f"{origin}: coordinate '{name}' is not strictly monotone "
+                       f"(repeated or out-of-order values)")
+    return values
+
+
+def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
+                    name_map: dict[str, str] | None = None) -> tuple[xr.Dataset, list[str]]:
+    """Bring a field Dataset from any solver to the SPEC section 6 form.
+
+    The four unknowns are found through ``name_map`` (``{"eps_s": "EP_S"}``, or a
+    ``1-NAME`` complement, or a ``NAME[i]`` vector component) or else through
+    :data:`ALIASES`; the two spatial dims may come in either order, beside any length-1
+    dims; decreasing coordinates are flipped; units are converted to SI where they can
+    be read. Derived fields in the file are ignored and recomputed from the shared
+    closures with ``material``, so that every stage sees one definition. Returns the
+    Dataset and one note per mapped quantity; the first problem is a :class:`BadInput`
+    naming ``origin``, the variable and what is wrong.
+    """
+    name_map = dict(name_map or {})
+    sources = _resolve_sources(dataset, origin, name_map)
+    notes: list[str] = []
+
+    first = sources["eps_s"]
+    first_var = dataset[first.name]
+    spatial = _spatial_dims(first_var, f"{origin}", f"'{first.name}' (eps_s)",
+                            _component_dim(first_var) if first.component is not None else None)
+    axes: dict[str, tuple[str, str]] = {}
+    for dim in spatial:
+        coordinate, axis = _coordinate_for(dataset, dim, origin, name_map, spatial)
+        if axis in axes:
+            raise BadInput(f"{origin}: coordinates '{axes[axis][1]}' and '{coordinate}' both read "
+                           f"as {axis}; map them with --var x=NAME --var z=NAME")
+        axes[axis] = (dim, coordinate)
+    coordinates = {}
+    for axis, (dim, name) in axes.items():
+        values = _coordinate_values(dataset, name, dim, origin)
+        values, unit_note = _to_si(values, dataset[name], "m", origin, f"'{name}' ({axis})")
+        coordinates[axis] = values
+        notes.append(f"{axis:<8}<- {name} [{unit_note}], {values.size} points")
+    z_dim, x_dim = axes[Z][0], axes[X][0]
+    axial_is_y = axes[Z][1].lower() in _Y_NAMES or str(z_dim).lower() in _Y_NAMES
+
+    fields: dict[str, np.ndarray] = {}
+    for quantity, source in sources.items():
+        variable = dataset[source.name]
+        label = f"'{source.name}' ({quantity})"
+        component_dim = _component_dim(variable) if source.component is not None else None
+        if source.component is not None and component_dim is None:
+            raise BadInput(f"{origin}: variable {label} has no vector component dimension "
+                           f"(dims {tuple(variable.dims)})")
+        dims = _spatial_dims(variable, origin, label, component_dim)
+        if set(dims) != {z_dim, x_dim}:
+            raise BadInput(f"{origin}: variable {label} lies on dims {dims} but '{first.name}' on "
+                           f"{spatial} (mismatched coordinates)")
+        if component_dim is not None:
+            count = variable.sizes[component_dim]
+            index = source.component
+            if index == "x":
+                index = 0
+            elif index == "axial":
+                index = 1 if (axial_is_y or count == 2) else 2
+            if not 0 <= index < count:
+                raise BadInput(f"{origin}: variable {label} has {count} components; "
+                               f"component {index} does not exist")
+            variable = variable.isel({component_dim: index})
+        squeeze = [d for d in variable.dims if d not in (z_dim, x_dim)]
+        values = np.asarray(variable.isel({d: 0 for d in squeeze}).transpose(z_dim, x_dim).values,
+                            dtype=np.float64)
+        if not np.all(np.isfinite(values)):
+            count = int(np.count_nonzero(~np.isfinite(values)))
+            raise BadInput(f"{origin}: variable {label} has {count} NaN or inf values")
+        values, unit_note = _to_si(values, variable, PRIMARY[quantity][0], origin, label)
+        if source.complement:
+            values = 1.0 - values
+        fields[quantity] = values
+        notes.append(f"{quantity:<8}<- {source.describe()} [{unit_note}]")
+
+    order = {}
+    for axis in (X, Z):
+        if coordinates[axis][1] < coordinates[axis][0]:
+            coordinates[axis] = coordinates[axis][::-1]
+            order[axis] = True
+            notes.append(f"{axis:<8}   decreasing in the file: flipped")
+    for quantity in fields:
+        if order.get(Z):
+            fields[quantity] = fields[quantity][::-1, :]
+        if order.get(X):
+            fields[quantity] = fields[quantity][:, ::-1]
+        fields[quantity] = np.ascontiguousarray(fields[quantity])
+    check_admissible(fields, origin, material.eps_max)
+    normalised = field_dataset(
+        coordinates[X], coordinates[Z], add_derived(fields, material),
+        title=str(dataset.attrs.get("title", f"field from {Path(origin).name}")),
+        source=f"external file {Path(origin).name}"
+               + (f" ({dataset.attrs['source']})" if "source" in dataset.attrs else ""),
+        history=f"brought to the granular-pinn contract from {origin} by pipeline.io.normalise_field",
+        attrs={"external_origin": str(origin), "external_mapping": "; ".join(notes)},
+    )
+    return normalised, notes
+
+
+def check_admissible(fields: dict[str, np.ndarray], origin: str, eps_max: float) -> None:
+    """eps_s in [0, eps_max) and theta_s >= 0, the physical range of the closures."""
+    eps = fields["eps_s"]
+    if eps.min() < 0.0 or eps.max() >= eps_max:
+        raise BadInput(f"{origin}: variable 'eps_s' must lie in [0, {eps_max}), "
+                       f"got [{eps.min():.4g}, {eps.max():.4g}]")
+    theta = fields["theta_s"]
+    if theta.min() < 0.0:
+        raise BadInput(f"{origin}: variable 'theta_s' is negative (min {theta.min():.4g} m2 s-2)")
+
+
+def read_any_field(path: str | Path, material: Material, name_map: dict[str, str] | None = None
+                   ) -> tuple[xr.Dataset, list[str]]:
+    """Read a field file in the contract form or in any form :func:`normalise_field`
+    accepts; the result is a validated SPEC section 6 Dataset with derived fields."""
+    origin = str(path)
+    normalised, notes = normalise_field(open_dataset(path), origin, material, name_map)
+    validate_field(normalised, origin, material.eps_max)
+    return normalised, notes
+
+
+# ---------------------------------------------------------------------------------
+# Probe files: the four unknowns at scattered cell centres, along a `probe` dimension.
+# ---------------------------------------------------------------------------------
+
+PROBE_COORDINATES = {
+    X: ("m", "cross-channel position of the probe (a cell centre)"),
+    Z: ("m", "axial position of the probe (a cell centre)"),
+}
+
+
+def probe_dataset(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], *,
+                  title: str, source: str, history: str, attrs: dict | None = None) -> xr.Dataset:
+    """A probe Dataset: dim ``probe``; ``x(probe)``, ``z(probe)`` in m; ``u_x``, ``u_z``,
+    ``eps_s``, ``theta_s`` along ``probe`` with their contract units."""
+    x = np.asarray(x, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    if x.shape != z.shape or x.ndim != 1:
+        raise ValueError(f"probe positions: x {x.shape} and z {z.shape} must be equal 1-D shapes")
+    data_vars = {}
+    for name, (units, long_name) in PRIMARY.items():
+        values = np.asarray(fields[name], dtype=np.float64)
+        if values.shape != x.shape:
+            raise ValueError(f"{name}: shape {values.shape} is not (probe,) = {x.shape}")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{name}: non-finite probe values")
+        data_vars[name] = ((PROBE,), values, {"units": units, "long_name": f"{long_name} at the probe"})
+    coords = {
+        axis: ((PROBE,), values, {"units": PROBE_COORDINATES[axis][0], "long_name": PROBE_COORDINATES[axis][1]})
+        for axis, values in ((X, x), (Z, z))
+    }
+    dataset = xr.Dataset(data_vars, coords=coords)
+    dataset.attrs.update({
+        "Conventions": CONVENTIONS,
+        "featureType": "point",
+        "title": title,
+        "source": source,
+        "history": f"{now_utc()} {history}",
+        "granular_pinn_version": project_version(),
+        **(attrs or {}),
+    })
+    return dataset
+
+
+def validate_probes(dataset: xr.Dataset, origin: str) -> None:
+    """Check a probe Dataset: a ``probe`` dim, x and z, the four unknowns, units, finite."""
+    if PROBE not in dataset.dims:
+        raise BadInput(f"{origin}: no '{PROBE}' dimension: not a probe file")
+    for name in (X, Z, *PRIMARY):
+        if name not in dataset.variables:
+            raise BadInput(f"{origin}: variable '{name}' is missing")
+        variable = dataset[name]
+        if variable.dims != (PROBE,):
+            raise BadInput(f"{origin}: variable '{name}' has dims {variable.dims}, expected ('probe',)")
+        expected = PRIMARY[name][0] if name in PRIMARY else "m"
+        if variable.attrs.get("units") != expected:
+            raise BadInput(f"{origin}: variable '{name}' has units {variable.attrs.get('units')!r}, "
+                           f"expected {expected!r}")
+        if not np.all(np.isfinite(variable.values)):
+            raise BadInput(f"{origin}: variable '{name}' has NaN or inf values")
+
+
+def read_probes(path: str | Path) -> xr.Dataset:
+    """Read and validate a probe file written by :func:`probe_dataset`."""
+    dataset = open_dataset(path)
+    validate_probes(dataset, str(path))
+    return dataset

@@ -1,0 +1,95 @@
+"""The score (SPEC section 5): paper eq. 32 over the full field and along each
+analysis height, nine quantities, derived ones from the shared closures, in the
+scores.json form of SPEC section 7."""
+
+import json
+
+import numpy as np
+import pytest
+
+from _synthetic_fields import SCENE, perturbed, synthetic_reference
+from cfd import closures
+from cfd.errors import BadInput
+from pipeline import io
+from pipeline.sample import ANALYSIS_HEIGHTS
+from pipeline.score import l2_relative_error, score
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return synthetic_reference()
+
+
+def _scaled(reference, name, factor):
+    fields = {n: reference[n].values.copy() for n in io.PRIMARY}
+    fields[name] = fields[name] * factor
+    return io.field_dataset(reference.x.values, reference.z.values, io.add_derived(fields, SCENE.material),
+                            title="t", source="t", history="t", attrs=dict(reference.attrs))
+
+
+def test_l2_relative_error_is_eq_32():
+    y = np.array([1.0, 2.0, 3.0])
+    y_hat = np.array([1.1, 1.9, 3.3])
+    expected = np.sqrt(np.mean((y_hat - y) ** 2)) / np.sqrt(np.mean(y ** 2))
+    assert l2_relative_error(y_hat, y) == pytest.approx(expected, rel=1e-15)
+    assert l2_relative_error(2 * y, y) == pytest.approx(1.0)
+
+
+def test_scores_json_form(reference):
+    scores = score(perturbed(reference), reference)
+    assert set(scores["full_field"]) == set(io.SCORED) == {
+        "u_x", "u_z", "eps_s", "theta_s", "mu_s", "k_s", "gamma_s", "p_kin", "p_col"}
+    assert list(scores["heights"]) == ["0.37425", "0.48825", "0.68475", "0.74925"]
+    for per_height in scores["heights"].values():
+        assert set(per_height) == set(io.SCORED)
+    assert scores["wall_s"] == 1.5 and scores["iterations"] == 10
+    json.dumps(scores, allow_nan=False)
+
+
+def test_a_perfect_reconstruction_scores_zero(reference):
+    scores = score(reference, reference)
+    assert all(value == 0.0 for value in scores["full_field"].values())
+
+
+def test_a_uniform_scaling_scores_its_size(reference):
+    scores = score(_scaled(reference, "u_z", 1.01), reference)
+    assert scores["full_field"]["u_z"] == pytest.approx(0.01, rel=1e-10)
+    assert scores["full_field"]["eps_s"] == 0.0 and scores["full_field"]["mu_s"] == 0.0
+    for height in scores["heights"].values():
+        assert height["u_z"] == pytest.approx(0.01, rel=1e-10)
+
+
+def test_per_height_scores_use_the_nearest_row(reference):
+    recon = perturbed(reference)
+    scores = score(recon, reference)
+    for height in ANALYSIS_HEIGHTS:
+        row = int(np.argmin(np.abs(reference.z.values - height)))
+        assert scores["row_heights"][repr(height)] == reference.z.values[row]
+        expected = l2_relative_error(recon.theta_s.values[row], reference.theta_s.values[row])
+        assert scores["heights"][repr(height)]["theta_s"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_derived_scores_come_from_the_closures_not_the_file(reference):
+    recon = perturbed(reference)
+    honest = score(recon, reference)
+    tampered = recon.copy()
+    tampered["mu_s"] = tampered["mu_s"] * 3.0
+    assert score(tampered, reference) == honest
+    theta_hat, eps_hat = recon.theta_s.values, recon.eps_s.values
+    expected = l2_relative_error(closures.dissipation(eps_hat, theta_hat, SCENE.material),
+                                 closures.dissipation(reference.eps_s.values, reference.theta_s.values,
+                                                      SCENE.material))
+    assert honest["full_field"]["gamma_s"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_zero_reference_gives_null_not_nan(reference):
+    zero = _scaled(reference, "u_x", 0.0)
+    scores = score(zero, zero)
+    assert scores["full_field"]["u_x"] is None
+    json.dumps(scores, allow_nan=False)
+
+
+def test_grids_must_match(reference):
+    other = synthetic_reference(x=reference.x.values[::2])
+    with pytest.raises(BadInput, match="coordinate 'x' .* does not match"):
+        score(other, reference)
