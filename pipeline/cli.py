@@ -42,50 +42,68 @@ def build_parser() -> argparse.ArgumentParser:
     common(cfd)
     cfd.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
 
+    def reference(stage: argparse.ArgumentParser) -> None:
+        stage.add_argument("--reference", type=Path, metavar="F",
+                           help="field file (any solver) used instead of the CFD stage")
+        stage.add_argument("--var", action="append", default=[], metavar="NAME=SOURCE",
+                           help="with --reference: map a quantity to the file's name, e.g. eps_s=EP_S, "
+                                "eps_s=1-EP_G, u_z=U.particles[1], z=y")
+
+    def probes(stage: argparse.ArgumentParser) -> None:
+        stage.add_argument("--probes", choices=PROBE_SETS, default="heights8",
+                           help="probe strategy (default: heights8)")
+
+    def training(stage: argparse.ArgumentParser) -> None:
+        stage.add_argument("--budget", default="default", help="training preset and length (default: default)")
+        stage.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+
     sample = stages.add_parser("sample", help="probe data -> results/<scene>/<probes>/probes.nc")
     common(sample)
-    sample.add_argument("--reference", type=Path, help="field file to sample (default: the scene's reference)")
-    sample.add_argument("--probes", choices=PROBE_SETS, default="heights8")
-    sample.add_argument("--seed", type=int, default=0)
+    reference(sample)
+    probes(sample)
+    sample.add_argument("--seed", type=int, default=0, help="seed of random640 and of the noise")
     sample.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise per variable")
 
     train = stages.add_parser("train", help="PINN -> reconstruction.nc and model.h5")
     common(train)
-    train.add_argument("--reference", type=Path)
-    train.add_argument("--probes", choices=PROBE_SETS, default="heights8")
-    train.add_argument("--budget", default="default", help="training preset and length")
-    train.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    train.add_argument("--resume", action="store_true")
+    reference(train)
+    probes(train)
+    training(train)
+    train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
 
     score = stages.add_parser("score", help="L2 errors -> scores.json")
     common(score)
-    score.add_argument("--reference", type=Path)
-    score.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+    reference(score)
+    probes(score)
 
     report = stages.add_parser("report", help="figures and results/<scene>/report.md")
     common(report)
-    report.add_argument("--reference", type=Path)
-    report.add_argument("--probes", choices=PROBE_SETS, default="heights8")
+    reference(report)
+    probes(report)
 
     run_all = stages.add_parser("all", help="every stage that is not up to date")
     common(run_all)
-    run_all.add_argument("--reference", type=Path)
-    run_all.add_argument("--probes", choices=PROBE_SETS, default="heights8")
-    run_all.add_argument("--budget", default="default")
-    run_all.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    reference(run_all)
+    probes(run_all)
+    training(run_all)
     run_all.add_argument("--seed", type=int, default=0)
     run_all.add_argument("--noise", type=float, default=0.0)
 
     check = commands.add_parser("check", help="validate an external field file")
     check.add_argument("file", type=Path)
     check.add_argument("--var", action="append", default=[], metavar="NAME=SOURCE",
-                       help="map a contract variable to the file's name, e.g. eps_s=EP_S")
+                       help="map a quantity to the file's name, e.g. eps_s=EP_S, eps_s=1-EP_G, "
+                            "u_z=U.particles[1], z=y")
+    check.add_argument("--scene", default="pipe", help="scene whose material checks eps_s < eps_max (default: pipe)")
 
-    study = commands.add_parser("study", help="sparsity or cost studies")
+    study = commands.add_parser("study", help="sparsity or cost studies -> results/studies/")
     study.add_argument("kind", choices=("sparsity", "cost"))
-    study.add_argument("--scheduler", help="address of a distributed scheduler")
-    study.add_argument("--workers", type=int, default=1)
+    study.add_argument("--scheduler", help="address of a dask.distributed scheduler (needs dask)")
+    study.add_argument("--workers", type=int, default=1, help="local worker processes (default: 1)")
+    study.add_argument("--scene", default="pipe")
     study.add_argument("--out", type=Path, default=RESULTS)
+    reference(study)
+    training(study)
 
     bench = commands.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument("target", choices=("pinn", "cfd"))
@@ -107,14 +125,6 @@ def _list_scenes() -> int:
 def dispatch(args: argparse.Namespace) -> int:
     if args.command == "scenes":
         return _list_scenes()
-    if args.command == "run" and args.stage == "cfd":
-        from pipeline import cfd_stage
-
-        return cfd_stage.main(args)
-    if args.command == "run" and args.stage == "train":
-        from pipeline import train_stage
-
-        return train_stage.main(args)
     if args.command == "bench" and args.target == "pinn":
         from pipeline import bench
 

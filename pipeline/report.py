@@ -1,0 +1,152 @@
+"""``results/<case>/report.md``: what was run, the figures, and the scores beside the
+paper's (SPEC section 5).
+
+Every number in the report is read from the run's own files (``scores.json``,
+``run.json``, the attributes of ``reconstruction.nc`` and the reference); the paper's
+figures are the fixed table of SPEC section 5 below.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+from pipeline import io
+from pipeline.sample import ANALYSIS_HEIGHTS
+
+#: Bumped when the report's layout changes, so that an old report is rewritten.
+REPORT_VERSION = 1
+
+#: The paper's full-field L2 relative errors (SPEC section 5).
+PAPER_FULL_FIELD = {
+    "heights8": {"u_z": 1.1e-2, "eps_s": 1.6e-2, "theta_s": 3.7e-2},
+    "random640": {"u_z": 7.5e-3, "eps_s": 1.4e-2, "theta_s": 2.4e-2},
+    "heights2": {"u_z": 1.4e-1, "eps_s": 1.0e-1, "theta_s": 7.6e-1},
+}
+#: The paper's range over the four analysis heights (SPEC section 5).
+PAPER_HEIGHTS = {
+    "heights8": {"u_z": (6.9e-3, 4.5e-3), "eps_s": (6.5e-3, 5.7e-3), "theta_s": (1.2e-2, 4.8e-3)},
+    "random640": {"mu_s": (8.6e-2, 3.1e-2), "k_s": (8.6e-2, 3.1e-2), "gamma_s": (8.6e-2, 3.1e-2),
+                  "p_kin": (1.9e-2, 1.5e-2), "p_col": (1.2e-1, 6.0e-2)},
+}
+FIGURE_CAPTIONS = (
+    ("contours_u_x.png", "Radial velocity u_x: CFD, PINN, absolute error; probes dashed or dotted"),
+    ("contours_u_z.png", "Axial velocity u_z"),
+    ("contours_eps_s.png", "Solid volume fraction eps_s"),
+    ("contours_theta_s.png", "Granular temperature theta_s (log colour scale)"),
+    ("profiles.png", "Radial profiles at the analysis heights, PINN (dashed) against CFD (solid)"),
+    ("l2_full_field.png", "Full-field L2 relative errors"),
+    ("l2_heights.png", "L2 relative errors at the analysis heights"),
+    ("training_history.png", "Training history: loss terms, w_data, full-field L2 against wall time"),
+)
+
+
+def _number(value) -> str:
+    return "n/a" if value is None else f"{value:.2e}"
+
+
+def _attributes(path: Path) -> dict:
+    """Global attributes of a NetCDF file, without reading its data."""
+    if not path.is_file():
+        return {}
+    import netCDF4
+
+    with netCDF4.Dataset(path) as handle:
+        return {name: handle.getncattr(name) for name in handle.ncattrs()}
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=5, cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _seconds(value) -> str:
+    if value is None:
+        return "n/a"
+    value = float(value)
+    return f"{value:.0f} s ({value / 60:.1f} min)" if value >= 60 else f"{value:.1f} s"
+
+
+def run_table(case, probes: str) -> list[str]:
+    """What was run for one probe strategy, as a Markdown table."""
+    member = case.with_probes(probes)
+    scores = json.loads(member.scores_path.read_text())
+    log = json.loads(member.run_log_path.read_text()) if member.run_log_path.is_file() else {}
+    stages = log.get("stages", {})
+    train = stages.get("train", {})
+    recon = _attributes(member.reconstruction_path)
+    probe_attrs = _attributes(member.probes_path)
+    reference = _attributes(case.reference_path)
+    scene = case.scene
+    budget = recon.get("budget", train.get("budget", "n/a"))
+    device = recon.get("device", train.get("device", "n/a"))
+    points = probe_attrs.get("fraction_sampled")
+    cells = probe_attrs.get("grid_cells")
+    sampled = "n/a" if points is None or cells is None else \
+        f"{round(points * cells)} points, {100 * points:.2f} % of {cells} cells"
+    rows = [
+        ("scene", f"`{scene.name}` ({scene.grid.nx} x {scene.grid.nz} cells; effects: "
+                  f"{', '.join(scene.effects.names()) or 'none'}; sha256 {scene.content_hash[:12]})"),
+        ("reference", f"`{case.reference_path}` ({reference.get('source', 'n/a')})"),
+        ("probes", f"`{probes}`, {sampled}, seed {probe_attrs.get('seed', 'n/a')}, "
+                   f"noise {probe_attrs.get('noise', 'n/a')}"),
+        ("budget", f"`{budget}` on {device}"),
+        ("training", f"{_seconds(scores.get('wall_s'))}, {scores.get('iterations', 'n/a')} iterations"),
+        ("stage wall times", ", ".join(f"{name} {_seconds(entry.get('wall_s'))}"
+                                       for name, entry in stages.items()) or "n/a"),
+        ("machine", recon.get("machine", log.get("machine", "n/a"))),
+    ]
+    lines = ["| | |", "|---|---|"] + [f"| {key} | {value} |" for key, value in rows]
+    return lines
+
+
+def score_tables(probes: str, scores: dict) -> list[str]:
+    """The full-field and per-height L2 tables, beside the paper's figures."""
+    paper_full = PAPER_FULL_FIELD.get(probes, {})
+    lines = [f"Full field (paper: {probes if paper_full else 'no figures for this case'}):", "",
+             "| quantity | this run | paper |", "|---|---|---|"]
+    for name in io.SCORED:
+        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} | "
+                     f"{_number(paper_full.get(name)) if name in paper_full else ''} |")
+    paper_heights = PAPER_HEIGHTS.get(probes, {})
+    heights = list(scores["heights"])
+    lines += ["", "At the analysis heights (never supervised; paper's range over the four heights):", "",
+              "| quantity | " + " | ".join(f"z = {h} m" for h in heights) + " | paper |",
+              "|---|" + "---|" * (len(heights) + 1)]
+    for name in io.SCORED:
+        paper = paper_heights.get(name)
+        paper_text = "" if paper is None else f"{paper[0]:.1e} .. {paper[1]:.1e}"
+        cells = " | ".join(_number(scores["heights"][h].get(name)) for h in heights)
+        lines.append(f"| `{name}` | {cells} | {paper_text} |")
+    return lines
+
+
+def render_report(case, strategies: list[str]) -> str:
+    """The Markdown text of ``<case>/report.md``."""
+    lines = [
+        f"# Reconstruction report: `{case.name}`",
+        "",
+        f"Generated {io.now_utc()} by `pipeline run report` (granular-pinn {io.project_version()}, "
+        f"commit {_commit()}). The CFD reference is the truth; the PINN saw only the probes and the "
+        f"physics (no boundary conditions). L2 relative error = sqrt(mean((y_hat - y)^2)) / "
+        f"sqrt(mean(y^2)) (SPEC section 5); derived quantities come from the shared closures. "
+        f"The paper's figures are for its own reference, so they are a bar to meet, not numbers "
+        f"to reproduce. Analysis heights: {', '.join(str(h) for h in ANALYSIS_HEIGHTS)} m.",
+        "",
+    ]
+    for probes in strategies:
+        member = case.with_probes(probes)
+        scores = json.loads(member.scores_path.read_text())
+        lines += [f"## `{probes}`", "", "What was run:", ""]
+        lines += run_table(case, probes)
+        lines += [""] + score_tables(probes, scores) + [""]
+        manifest = member.figures_dir / "manifest.json"
+        present = json.loads(manifest.read_text()).get("figures", []) if manifest.is_file() else []
+        for name, caption in FIGURE_CAPTIONS:
+            if name in present:
+                lines += [f"![{caption}]({probes}/figures/{name})", "", f"*{caption}.*", ""]
+    return "\n".join(lines).rstrip() + "\n"

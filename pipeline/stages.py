@@ -1,0 +1,478 @@
+"""The stages a user runs and the rule that skips them (SPEC section 7).
+
+Data flows one way: scene -> CFD reference (or a user's ``--reference`` file) ->
+probes -> PINN training -> reconstruction -> scores -> figures and report. Each stage
+writes its output atomically and records, in the output itself, the SHA-256 of its
+inputs and settings (``inputs_sha256``). A stage is up to date when its output exists
+and carries the key its inputs and settings give now; ``run all`` runs only the stages
+that are not, so a second call does nothing and says so, and a call that was
+interrupted picks up at the first stage whose output is missing (the CFD and training
+stages also resume from their own checkpoints).
+
+Where results go, for a case called ``<case>`` (the scene's name, or the stem of the
+``--reference`` file when one is given, so an external field never replaces the
+scene's own results):
+
+- ``<out>/reference/<scene>.nc``: the scene's CFD reference;
+- ``<out>/<case>/reference.nc``: a ``--reference`` file brought to the contract form;
+- ``<out>/<case>/<probes>/``: ``probes.nc``, ``reconstruction.nc``, ``model.h5``,
+  ``scores.json``, ``figures/*.png``, ``run.json`` (what ran, when, how long, where);
+- ``<out>/<case>/report.md``; ``<out>/studies/``: the studies' tables and plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from cfd.errors import BadInput
+from cfd.scene import Scene, load_scene
+from pipeline import io
+
+#: Key written into every output this module makes, and read back to decide skipping.
+KEY = "inputs_sha256"
+
+
+@dataclass(frozen=True)
+class Case:
+    """One scene (and perhaps one external reference) with one probe strategy, and the
+    paths of everything made for it."""
+
+    scene: Scene
+    results: Path
+    probes: str = "heights8"
+    external_reference: Path | None = None
+    name_map: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def name(self) -> str:
+        return self.external_reference.stem if self.external_reference else self.scene.name
+
+    @property
+    def case_dir(self) -> Path:
+        return self.results / self.name
+
+    @property
+    def reference_path(self) -> Path:
+        if self.external_reference:
+            return self.case_dir / "reference.nc"
+        return self.results / "reference" / f"{self.scene.name}.nc"
+
+    @property
+    def run_dir(self) -> Path:
+        return self.case_dir / self.probes
+
+    @property
+    def probes_path(self) -> Path:
+        return self.run_dir / "probes.nc"
+
+    @property
+    def reconstruction_path(self) -> Path:
+        return self.run_dir / "reconstruction.nc"
+
+    @property
+    def model_path(self) -> Path:
+        return self.run_dir / "model.h5"
+
+    @property
+    def scores_path(self) -> Path:
+        return self.run_dir / "scores.json"
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.run_dir / "figures"
+
+    @property
+    def run_log_path(self) -> Path:
+        return self.run_dir / "run.json"
+
+    @property
+    def report_path(self) -> Path:
+        return self.case_dir / "report.md"
+
+    def with_probes(self, probes: str) -> "Case":
+        return Case(self.scene, self.results, probes, self.external_reference, self.name_map)
+
+
+def case_from_args(args: argparse.Namespace) -> Case:
+    """The case a command line names: ``--scene``, ``--out``, ``--probes``, ``--reference``."""
+    scene = load_scene(getattr(args, "scene", "pipe"))
+    reference = getattr(args, "reference", None)
+    name_map = io.parse_name_map(getattr(args, "var", None))
+    if reference is not None:
+        reference = Path(reference)
+        if not reference.is_file():
+            raise BadInput(f"{reference}: file not found (--reference)")
+    return Case(scene, Path(getattr(args, "out", "results")), getattr(args, "probes", "heights8"),
+                reference, tuple(sorted(name_map.items())))
+
+
+def machine_description() -> str:
+    """CPU model, core count and OS of this machine, for the report."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def say(message: str) -> None:
+    print(message, flush=True)
+
+
+# ---------------------------------------------------------------------------------
+# The CFD and training stages belong to their own modules; these adapters are the
+# only calls into them (tests replace them with fakes).
+# ---------------------------------------------------------------------------------
+
+def run_cfd(scene: Scene, results: Path, resume: bool, progress: bool) -> Path:
+    from pipeline import cfd_stage
+
+    return cfd_stage.run_cfd(scene, results, resume=resume, progress=progress)
+
+
+def cfd_is_up_to_date(scene: Scene, path: Path) -> bool:
+    from pipeline import cfd_stage
+
+    return cfd_stage.is_up_to_date(scene, path)
+
+
+def run_train(case: Case, budget: str, device: str, resume: bool, progress: bool) -> Path:
+    from pipeline import train_stage
+
+    return train_stage.run_train(case.scene, case.reference_path, case.probes_path, case.run_dir,
+                                 budget=budget, device=device, resume=resume, progress=progress,
+                                 probes=case.probes)
+
+
+def train_is_up_to_date(case: Case, budget: str, device: str) -> bool:
+    from pipeline import train_stage
+
+    return train_stage.is_up_to_date(case.scene, case.reference_path, case.probes_path, case.run_dir,
+                                     budget=budget, device=device, probes=case.probes)
+
+
+# ---------------------------------------------------------------------------------
+# Stages. Each returns True when it ran, False when its output was up to date.
+# ---------------------------------------------------------------------------------
+
+def _recorded_key(path: Path) -> str | None:
+    """The ``inputs_sha256`` a NetCDF or JSON output carries, or None."""
+    if not path.is_file():
+        return None
+    try:
+        if path.suffix == ".json":
+            return json.loads(path.read_text()).get(KEY)
+        if path.suffix == ".md":
+            for line in path.read_text().splitlines():
+                if line.startswith(f"<!-- {KEY}:"):
+                    return line.split(":", 1)[1].strip(" ->")
+            return None
+        import netCDF4
+
+        with netCDF4.Dataset(path) as handle:
+            return getattr(handle, KEY, None)
+    except Exception:  # an unreadable output is simply not up to date
+        return None
+
+
+def stage_reference(case: Case, resume: bool = True, progress: bool = True) -> bool:
+    """The field every later stage reads: the scene's CFD reference, or a
+    ``--reference`` file brought to the contract form (checked before anything is
+    written, so a bad file leaves ``results/`` as it was)."""
+    if case.external_reference is None:
+        path = case.reference_path
+        if path.is_file() and cfd_is_up_to_date(case.scene, path):
+            say(f"cfd       up to date   {path}")
+            return False
+        say(f"cfd       running      scene {case.scene.name} -> {path}")
+        run_cfd(case.scene, case.results, resume=resume, progress=progress)
+        return True
+    source = case.external_reference
+    key = io.settings_sha256(stage="reference", file=io.file_sha256(source),
+                             name_map=case.name_map, scene=case.scene.content_hash)
+    if _recorded_key(case.reference_path) == key:
+        say(f"reference up to date   {case.reference_path} (from {source})")
+        return False
+    normalised, notes = io.read_any_field(source, case.scene.material, dict(case.name_map))
+    _check_sampling(normalised, case, str(source))
+    normalised.attrs.update(io.scene_attributes(case.scene))
+    normalised.attrs[KEY] = key
+    io.write_atomic(normalised, case.reference_path)
+    say(f"reference brought to the contract form: {source} -> {case.reference_path}")
+    for note in notes:
+        say(f"          {note}")
+    return True
+
+
+def _check_sampling(field, case: Case, origin: str) -> None:
+    """Stop before anything is written when the probes or the analysis heights do not
+    fit the field's grid (a domain too short, a grid too coarse)."""
+    from pipeline.sample import ANALYSIS_HEIGHTS, nearest_rows, sample_probes
+
+    sample_probes(field, case.probes, eps_max=case.scene.material.eps_max, origin=origin)
+    nearest_rows(field[io.Z].values, ANALYSIS_HEIGHTS, origin)
+
+
+def _require(path: Path, stage: str) -> None:
+    if not path.is_file():
+        raise BadInput(f"{path}: not found; run `pipeline run {stage}` (or `pipeline run all`) first")
+
+
+def sample_key(case: Case, seed: int, noise: float) -> str:
+    return io.settings_sha256(stage="sample", reference=io.file_sha256(case.reference_path),
+                              strategy=case.probes, seed=seed, noise=noise)
+
+
+def stage_sample(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
+    """``probes.nc`` from the reference (SPEC section 3)."""
+    from pipeline.sample import sample_probes
+
+    _require(case.reference_path, "cfd")
+    key = sample_key(case, seed, noise)
+    if _recorded_key(case.probes_path) == key:
+        say(f"sample    up to date   {case.probes_path}")
+        return False
+    reference = io.read_field(case.reference_path)
+    probes = sample_probes(reference, case.probes, seed=seed, noise=noise,
+                           eps_max=case.scene.material.eps_max, origin=str(case.reference_path))
+    probes.attrs[KEY] = key
+    probes.attrs["reference_file"] = str(case.reference_path)
+    io.write_atomic(probes, case.probes_path)
+    say(f"sample    wrote        {case.probes_path} ({probes.sizes[io.PROBE]} points, "
+        f"{100 * probes.attrs['fraction_sampled']:.2f} % of the grid)")
+    return True
+
+
+def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume: bool = True,
+                progress: bool = True) -> bool:
+    """``reconstruction.nc`` and ``model.h5`` (the training stage's own module)."""
+    _require(case.reference_path, "cfd")
+    _require(case.probes_path, "sample")
+    if case.reconstruction_path.is_file() and train_is_up_to_date(case, budget, device):
+        say(f"train     up to date   {case.reconstruction_path}")
+        return False
+    say(f"train     running      budget {budget!r} on {device} -> {case.run_dir}")
+    run_train(case, budget, device, resume=resume, progress=progress)
+    return True
+
+
+def stage_score(case: Case) -> bool:
+    """``scores.json`` (SPEC sections 5 and 7)."""
+    from pipeline.score import score
+
+    _require(case.reference_path, "cfd")
+    _require(case.reconstruction_path, "train")
+    key = io.settings_sha256(stage="score", reference=io.file_sha256(case.reference_path),
+                             reconstruction=io.file_sha256(case.reconstruction_path))
+    if _recorded_key(case.scores_path) == key:
+        say(f"score     up to date   {case.scores_path}")
+        return False
+    reconstruction = io.read_field(case.reconstruction_path)
+    reference = io.read_field(case.reference_path)
+    scores = score(reconstruction, reference, case.scene.material)
+    if scores["wall_s"] is None or scores["iterations"] is None:
+        from pipeline.figures import read_history
+
+        history = read_history(case.model_path)
+        if scores["wall_s"] is None and history.get("wall_s") is not None:
+            scores["wall_s"] = float(history["wall_s"][-1])
+        if scores["iterations"] is None and history.get("iteration") is not None:
+            scores["iterations"] = int(history["iteration"][-1])
+    scores.update({"scene": case.scene.name, "probes": case.probes, KEY: key})
+    io.write_bytes_atomic((json.dumps(scores, indent=2) + "\n").encode(), case.scores_path)
+    full = scores["full_field"]
+    say(f"score     wrote        {case.scores_path} (full field L2: u_z {full['u_z']:.3g}, "
+        f"eps_s {full['eps_s']:.3g}, theta_s {full['theta_s']:.3g})")
+    return True
+
+
+def figures_key(case: Case) -> str:
+    files = (case.reference_path, case.probes_path, case.reconstruction_path, case.scores_path)
+    model = io.file_sha256(case.model_path) if case.model_path.is_file() else None
+    return io.settings_sha256(stage="figures", files=[io.file_sha256(p) for p in files], model=model)
+
+
+def stage_figures(case: Case) -> bool:
+    """``figures/*.png`` for one probe strategy (:mod:`pipeline.figures`)."""
+    for path, stage in ((case.reference_path, "cfd"), (case.probes_path, "sample"),
+                        (case.reconstruction_path, "train"), (case.scores_path, "score")):
+        _require(path, stage)
+    key = figures_key(case)
+    manifest_path = case.figures_dir / "manifest.json"
+    if _recorded_key(manifest_path) == key:
+        manifest = json.loads(manifest_path.read_text())
+        if all((case.figures_dir / name).is_file() for name in manifest.get("figures", [])):
+            say(f"figures   up to date   {case.figures_dir}")
+            return False
+    from pipeline import figures
+
+    started = time.perf_counter()
+    names = figures.make_figures(
+        reference=io.read_field(case.reference_path),
+        reconstruction=io.read_field(case.reconstruction_path),
+        probes=io.read_probes(case.probes_path),
+        scores=json.loads(case.scores_path.read_text()),
+        model_path=case.model_path,
+        out_dir=case.figures_dir,
+        material=case.scene.material,
+        title=f"{case.name}, {case.probes}",
+    )
+    manifest = {KEY: key, "figures": names, "wall_s": time.perf_counter() - started}
+    io.write_bytes_atomic((json.dumps(manifest, indent=2) + "\n").encode(), manifest_path)
+    say(f"figures   wrote        {len(names)} PNGs in {case.figures_dir}")
+    return True
+
+
+def scored_strategies(case: Case) -> list[str]:
+    """The probe strategies of this case that have a ``scores.json``, in study order."""
+    from pipeline.sample import STRATEGIES
+
+    return [probes for probes in STRATEGIES if case.with_probes(probes).scores_path.is_file()]
+
+
+def stage_report(case: Case) -> bool:
+    """``<case>/report.md``, over every probe strategy of the case that has scores."""
+    from pipeline import report
+
+    strategies = scored_strategies(case)
+    if not strategies:
+        raise BadInput(f"{case.scores_path}: not found; run `pipeline run score` (or `pipeline run all`) first")
+    parts = []
+    for probes in strategies:
+        member = case.with_probes(probes)
+        manifest = member.figures_dir / "manifest.json"
+        parts.append([probes, io.file_sha256(member.scores_path),
+                      io.file_sha256(manifest) if manifest.is_file() else None,
+                      io.file_sha256(member.run_log_path) if member.run_log_path.is_file() else None])
+    key = io.settings_sha256(stage="report", parts=parts, version=report.REPORT_VERSION)
+    if _recorded_key(case.report_path) == key:
+        say(f"report    up to date   {case.report_path}")
+        return False
+    text = report.render_report(case, strategies)
+    io.write_bytes_atomic((text + f"\n<!-- {KEY}: {key} -->\n").encode(), case.report_path)
+    say(f"report    wrote        {case.report_path}")
+    return True
+
+
+def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None) -> None:
+    """Record in ``run.json`` that ``stage`` ran, how long it took and where."""
+    log = {}
+    if case.run_log_path.is_file():
+        try:
+            log = json.loads(case.run_log_path.read_text())
+        except ValueError:
+            log = {}
+    log.setdefault("stages", {})[stage] = {"wall_s": round(wall_s, 3), "finished": io.now_utc(), **(extra or {})}
+    log.update({"scene": case.scene.name, "case": case.name, "probes": case.probes,
+                "machine": machine_description()})
+    io.write_bytes_atomic((json.dumps(log, indent=2) + "\n").encode(), case.run_log_path)
+
+
+def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: int = 0,
+             noise: float = 0.0, progress: bool = True, report: bool = True) -> int:
+    """Every stage of one case that is not up to date; the count of stages that ran."""
+    ran = 0
+    timed = [
+        ("cfd", lambda: stage_reference(case, resume=True, progress=progress), {}),
+        ("sample", lambda: stage_sample(case, seed=seed, noise=noise), {"seed": seed, "noise": noise}),
+        ("train", lambda: stage_train(case, budget=budget, device=device, resume=True, progress=progress),
+         {"budget": budget, "device": device}),
+        ("score", lambda: stage_score(case), {}),
+        ("figures", lambda: stage_figures(case), {}),
+    ]
+    for stage, action, extra in timed:
+        started = time.perf_counter()
+        if action():
+            ran += 1
+            _log_stage(case, stage, time.perf_counter() - started, extra)
+    if report and stage_report(case):
+        ran += 1
+    return ran
+
+
+# ---------------------------------------------------------------------------------
+# Commands.
+# ---------------------------------------------------------------------------------
+
+def _progress() -> bool:
+    return sys.stderr.isatty()
+
+
+def check_main(args: argparse.Namespace) -> int:
+    """``pipeline check FILE.nc [--var NAME=SOURCE ...]``: can this file be a reference?"""
+    scene = load_scene(getattr(args, "scene", "pipe"))
+    name_map = io.parse_name_map(args.var)
+    raw = io.open_dataset(args.file)
+    try:
+        io.validate_field(raw, str(args.file), scene.material.eps_max)
+        form = "already in the contract form (SPEC section 6)"
+    except BadInput:
+        form = "can be brought to the contract form (SPEC section 6)"
+    normalised, notes = io.read_any_field(args.file, scene.material, name_map)
+    x, z = normalised[io.X].values, normalised[io.Z].values
+    say(f"{args.file}: ok, {form}")
+    say(f"  grid     {x.size} x {z.size} cell centres, x in [{x[0]:.6g}, {x[-1]:.6g}] m, "
+        f"z in [{z[0]:.6g}, {z[-1]:.6g}] m")
+    for note in notes:
+        say(f"  {note}")
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry point of ``pipeline run cfd|sample|train|score|report|all``, ``check`` and
+    ``study`` (see :mod:`pipeline.cli` for the arguments)."""
+    if args.command == "check":
+        return check_main(args)
+    if args.command == "study":
+        from pipeline import studies
+
+        return studies.main(args)
+    if args.command != "run":
+        raise BadInput(f"pipeline: unknown command {args.command!r}")
+    case = case_from_args(args)
+    started = time.perf_counter()
+    if args.stage == "cfd":
+        if case.external_reference is not None:
+            raise BadInput("pipeline run cfd: --reference replaces the CFD stage; use it with sample, train or all")
+        run_cfd(case.scene, case.results, resume=args.resume, progress=_progress())
+        return 0
+    if args.stage == "sample":
+        if case.external_reference is not None:
+            stage_reference(case)
+        stage_sample(case, seed=args.seed, noise=args.noise)
+        return 0
+    if args.stage == "train":
+        if case.external_reference is not None:
+            stage_reference(case)
+        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress())
+        return 0
+    if args.stage == "score":
+        stage_score(case)
+        return 0
+    if args.stage == "report":
+        for probes in scored_strategies(case):
+            stage_figures(case.with_probes(probes))
+        stage_report(case)
+        return 0
+    if args.stage == "all":
+        ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
+                       progress=_progress())
+        elapsed = time.perf_counter() - started
+        if ran == 0:
+            say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "
+                f"({elapsed:.1f} s)")
+        else:
+            say(f"pipeline: {ran} stage(s) ran in {elapsed:.1f} s; report: {case.report_path}")
+        return 0
+    raise BadInput(f"pipeline run: unknown stage {args.stage!r}")

@@ -1,0 +1,199 @@
+"""`pipeline run all` and the stages: a stage runs when its output is missing or was
+made from other inputs or settings, and is skipped otherwise; a second call does
+nothing and says so at once; an interrupted call picks up where it stopped; an
+external reference on another grid runs end to end. The CFD and training stages are
+fakes here (tests/_synthetic_fields.py), the rest is the real pipeline."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from _synthetic_fields import FakeStages, mfix_style, synthetic_reference
+from cfd.scene import load_scene
+from pipeline import figures, io, stages
+from pipeline.cli import main
+
+TINY = ["--scene", "pipe_tiny"]
+
+
+@pytest.fixture
+def fakes(monkeypatch):
+    return FakeStages().install(monkeypatch)
+
+
+@pytest.fixture
+def fast_figures(monkeypatch):
+    """Figures as empty PNG files: the figure code has its own tests."""
+    def make(*, out_dir, **_):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        names = ["contours_u_z.png", "profiles.png"]
+        for name in names:
+            (out_dir / name).write_bytes(b"\x89PNG\r\n\x1a\n")
+        return names
+    monkeypatch.setattr(figures, "make_figures", make)
+
+
+def _run(argv, capsys):
+    code = main(argv)
+    return code, capsys.readouterr().out
+
+
+def _mtimes(root):
+    return {str(p): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
+
+
+def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0, text
+    run_dir = tmp_path / "results" / "pipe_tiny" / "heights8"
+    for name in ("probes.nc", "reconstruction.nc", "model.h5", "scores.json", "run.json"):
+        assert (run_dir / name).is_file(), name
+    for name in figures.CONTOURED:
+        assert (run_dir / "figures" / f"contours_{name}.png").is_file()
+    assert (tmp_path / "results" / "reference" / "pipe_tiny.nc").is_file()
+    assert (tmp_path / "results" / "pipe_tiny" / "report.md").is_file()
+    scores = json.loads((run_dir / "scores.json").read_text())
+    assert set(scores) >= {"full_field", "heights", "wall_s", "iterations"}
+    assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
+
+    before = _mtimes(tmp_path)
+    started = time.perf_counter()
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0
+    assert time.perf_counter() - started < 2.0
+    assert "everything is up to date" in text and "nothing to do" in text
+    assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
+    assert _mtimes(tmp_path) == before
+
+
+def test_changed_settings_rerun_what_depends_on_them(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "1"]) == 0
+    probes_path = tmp_path / "results" / "pipe_tiny" / "random640" / "probes.nc"
+    first = io.read_probes(probes_path)
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "2"], capsys)
+    assert code == 0
+    assert "cfd       up to date" in text and "sample    wrote" in text and "score     wrote" in text
+    assert (fakes.cfd_calls, fakes.train_calls) == (1, 2)
+    second = io.read_probes(probes_path)
+    assert second.attrs["seed"] == 2 and not np.array_equal(first.z.values, second.z.values)
+    code, text = _run(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "2",
+                       "--budget", "quick"], capsys)
+    assert "sample    up to date" in text and "train     running" in text
+    assert fakes.train_calls == 3
+
+
+def test_an_interrupted_run_picks_up_where_it_stopped(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    fakes.interrupt_training = True
+    assert main(["run", "all", *TINY, *out]) == 130
+    run_dir = tmp_path / "results" / "pipe_tiny" / "heights8"
+    assert (run_dir / "probes.nc").is_file() and not (run_dir / "reconstruction.nc").exists()
+    capsys.readouterr()
+    fakes.interrupt_training = False
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0
+    assert "cfd       up to date" in text and "sample    up to date" in text
+    assert "train     running" in text and "report    wrote" in text
+    assert fakes.cfd_calls == 1
+
+
+def test_a_removed_output_is_remade_and_nothing_upstream(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["run", "all", *TINY, *out]) == 0
+    (tmp_path / "results" / "pipe_tiny" / "heights8" / "scores.json").unlink()
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert "train     up to date" in text and "score     wrote" in text
+    # the score is a pure function of its inputs: the same bytes, so the figures stand
+    assert "figures   up to date" in text
+    assert fakes.train_calls == 1
+
+
+def test_a_changed_reference_invalidates_everything_after_it(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["run", "all", *TINY, *out]) == 0
+    reference_path = tmp_path / "results" / "reference" / "pipe_tiny.nc"
+    changed = io.read_field(reference_path)
+    changed["u_z"] = changed["u_z"] * 1.01
+    io.write_atomic(changed, reference_path)
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert "cfd       up to date" in text and "sample    wrote" in text and "train     running" in text
+
+
+def test_run_all_with_an_mfix_style_reference_on_another_grid(tmp_path, fakes, capsys):
+    mfix, truth = mfix_style(synthetic_reference())
+    io.write_atomic(mfix, tmp_path / "mfix_export.nc")
+    out = ["--out", str(tmp_path / "results")]
+    code, text = _run(["run", "all", *TINY, "--reference", str(tmp_path / "mfix_export.nc"), *out], capsys)
+    assert code == 0, text
+    case_dir = tmp_path / "results" / "mfix_export"
+    reference = io.read_field(case_dir / "reference.nc")
+    assert (reference.sizes["x"], reference.sizes["z"]) == (16, 100)
+    np.testing.assert_allclose(reference.eps_s.values, truth.eps_s.values, rtol=1e-12)
+    reconstruction = io.read_field(case_dir / "heights8" / "reconstruction.nc")
+    assert reconstruction.sizes == reference.sizes
+    probes = io.read_probes(case_dir / "heights8" / "probes.nc")
+    assert probes.sizes["probe"] == 8 * 16
+    assert set(np.round(probes.z.values, 12)) <= set(np.round(reference.z.values, 12))
+    assert json.loads((case_dir / "heights8" / "scores.json").read_text())["full_field"]["u_z"] > 0
+    assert "u_z" in (case_dir / "report.md").read_text()
+    assert fakes.cfd_calls == 0
+    assert not (tmp_path / "results" / "pipe_tiny").exists()
+    assert not (tmp_path / "results" / "reference").exists()
+    code, text = _run(["run", "all", *TINY, "--reference", str(tmp_path / "mfix_export.nc"), *out], capsys)
+    assert "nothing to do" in text
+
+
+def test_an_external_reference_too_short_for_the_probes_writes_nothing(tmp_path, fakes, capsys):
+    short = synthetic_reference(z=(np.arange(50) + 0.5) * 0.01)
+    io.write_atomic(short[list(io.PRIMARY)], tmp_path / "short.nc")
+    assert main(["run", "all", *TINY, "--reference", str(tmp_path / "short.nc"),
+                 "--out", str(tmp_path / "results")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "short.nc: height z = 0.63375 m lies outside the domain" in err
+    assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.parametrize("stage, missing", [
+    ("sample", "reference/pipe_tiny.nc: not found; run `pipeline run cfd`"),
+    ("score", "reconstruction.nc: not found; run `pipeline run train`"),
+    ("report", "scores.json: not found; run `pipeline run score`"),
+    ("train", "reference/pipe_tiny.nc: not found; run `pipeline run cfd`"),
+])
+def test_single_stages_name_what_is_missing(stage, missing, tmp_path, fakes, capsys):
+    if stage == "score":
+        fakes.run_cfd(load_scene("pipe_tiny"), tmp_path / "results", False, False)
+    assert main(["run", stage, *TINY, "--out", str(tmp_path / "results")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and missing in err
+
+
+def test_single_stages_in_order(tmp_path, fakes, fast_figures, capsys):
+    out = [*TINY, "--out", str(tmp_path / "results")]
+    assert main(["run", "cfd", *out]) == 0
+    assert main(["run", "sample", *out, "--probes", "heights4"]) == 0
+    assert main(["run", "train", *out, "--probes", "heights4"]) == 0
+    assert main(["run", "score", *out, "--probes", "heights4"]) == 0
+    assert main(["run", "report", *out, "--probes", "heights4"]) == 0
+    report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert "## `heights4`" in report and "heights4/figures/contours_u_z.png" in report
+    capsys.readouterr()
+    assert main(["run", "sample", *out, "--probes", "heights4"]) == 0
+    assert "sample    up to date" in capsys.readouterr().out
+
+
+def test_case_paths_follow_spec_7():
+    case = stages.Case(load_scene("pipe"), stages.Path("results"))
+    assert str(case.reference_path) == "results/reference/pipe.nc"
+    assert str(case.probes_path) == "results/pipe/heights8/probes.nc"
+    assert str(case.model_path) == "results/pipe/heights8/model.h5"
+    assert str(case.report_path) == "results/pipe/report.md"
+    external = stages.Case(load_scene("pipe"), stages.Path("results"), "random640", stages.Path("/data/run7.nc"))
+    assert str(external.reference_path) == "results/run7/reference.nc"
+    assert str(external.scores_path) == "results/run7/random640/scores.json"
