@@ -197,3 +197,33 @@ def test_case_paths_follow_spec_7():
     external = stages.Case(load_scene("pipe"), stages.Path("results"), "random640", stages.Path("/data/run7.nc"))
     assert str(external.reference_path) == "results/run7/reference.nc"
     assert str(external.scores_path) == "results/run7/random640/scores.json"
+
+
+def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["study", "sparsity", *TINY, *out]) == 0
+    studies = tmp_path / "results" / "studies"
+    csv = (studies / "sparsity_pipe_tiny.csv").read_text().splitlines()
+    assert len(csv) == 1 + 2 * 5 and csv[0].startswith("strategy,points,region,u_x,u_z")
+    assert (studies / "sparsity_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
+    assert "`random640` (640 points)" in (studies / "sparsity_pipe_tiny.md").read_text()
+    assert fakes.train_calls == 5 and fakes.cfd_calls == 1
+    report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert "## `heights2`" in report and "## `random640`" in report
+    capsys.readouterr()
+    assert main(["study", "cost", *TINY, *out]) == 0
+    assert "| `heights8` |" in (studies / "cost_pipe_tiny.md").read_text()
+    assert fakes.train_calls == 5
+
+
+def test_study_scheduler_without_dask_is_a_clear_error(tmp_path, fakes, capsys):
+    pytest.importorskip("pipeline.studies")
+    try:
+        import dask.distributed  # noqa: F401
+        pytest.skip("dask is installed here")
+    except ImportError:
+        pass
+    assert main(["study", "sparsity", *TINY, "--out", str(tmp_path / "results"),
+                 "--scheduler", "tcp://127.0.0.1:8786"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs dask.distributed, which is not installed" in err
