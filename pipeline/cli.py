@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pipeline: solver failed: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("pipeline: interrupted; rerun with --resume to continue", file=sys.stderr)
+        print("pipeline: interrupted; `pipeline run all` picks up where it stopped "
+              "(a single stage: add --resume)", file=sys.stderr)
         return 130
 
 

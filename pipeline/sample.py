@@ -67,8 +67,9 @@ def sample_probes(reference: xr.Dataset, strategy: str, seed: int = 0, noise: fl
     height of :data:`HEIGHTS`) or ``random640`` (640 distinct cell centres, half with
     z <= 0.15 m and half above, drawn with ``numpy.random.default_rng(seed)``).
     ``noise`` R >= 0 multiplies each value by (1 + R xi), xi ~ N(0, 1), drawn after the
-    points from the same generator; noisy eps_s and theta_s are clipped to their
-    admissible range and the count is recorded. ``origin`` names the reference in
+    points from the same generator; a noisy eps_s is clipped into [0, eps_max) and a
+    noisy theta_s to at least 1e-3 of its clean value (the training's data weight
+    divides by it), and the count of clipped values is recorded. ``origin`` names the reference in
     error messages.
     """
     if strategy not in STRATEGIES:
@@ -111,10 +112,12 @@ def sample_probes(reference: xr.Dataset, strategy: str, seed: int = 0, noise: fl
         for name in io.PRIMARY:
             values[name] = values[name] * (1.0 + noise * rng.standard_normal(values[name].size))
         upper = eps_max * (1.0 - 1e-6)
+        clean_theta = np.asarray(reference["theta_s"].values, dtype=np.float64)[row_index, column_index]
+        theta_floor = 1e-3 * clean_theta  # the data weight u0^2 / theta_s needs theta_s > 0
         clipped += int(np.count_nonzero((values["eps_s"] < 0) | (values["eps_s"] > upper)))
-        clipped += int(np.count_nonzero(values["theta_s"] < 0))
+        clipped += int(np.count_nonzero(values["theta_s"] < theta_floor))
         values["eps_s"] = values["eps_s"].clip(0.0, upper)
-        values["theta_s"] = values["theta_s"].clip(0.0, None)
+        values["theta_s"] = np.maximum(values["theta_s"], theta_floor)
     attrs["noise_clipped_values"] = clipped
     attrs["fraction_sampled"] = row_index.size / (x.size * z.size)
     attrs["grid_cells"] = int(x.size * z.size)

@@ -227,3 +227,28 @@ def test_study_scheduler_without_dask_is_a_clear_error(tmp_path, fakes, capsys):
                  "--scheduler", "tcp://127.0.0.1:8786"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "needs dask.distributed, which is not installed" in err
+
+
+def test_run_all_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
+    """The real PINN stage for a few iterations on the synthetic reference (the CFD
+    stage stays a fake: its real run takes far longer than a test may)."""
+    pytest.importorskip("pipeline.train_stage")
+    from pinn import training
+
+    fakes = FakeStages()
+    monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
+    monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=20, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
+    out = [*TINY, "--out", str(tmp_path / "results"), "--budget", "test"]
+    assert main(["run", "all", *out]) == 0
+    run_dir = tmp_path / "results" / "pipe_tiny" / "heights8"
+    scores = json.loads((run_dir / "scores.json").read_text())
+    assert scores["iterations"] == 20 and scores["wall_s"] > 0
+    assert all(scores["full_field"][name] is not None for name in io.SCORED)
+    history = figures.read_history(run_dir / "model.h5")
+    assert history["iteration"][-1] == 20 and "w_data" in history
+    assert "budget | `test` on cpu" in (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    capsys.readouterr()
+    assert main(["run", "all", *out]) == 0
+    assert "nothing to do" in capsys.readouterr().out
