@@ -1,0 +1,240 @@
+"""Steady residuals of the solids-phase KTGF equations (SPEC section 1, paper eqs. 20-23).
+
+With every time derivative dropped, the residuals at a point are
+
+    e_m   = div(eps rho u)
+    e_u   = div(eps rho u u) + grad p_s - div(tau_s) [- eps rho g]
+    e_Th  = 3/2 div(eps rho u Th) - (-p_s I + tau_s) : grad u - div(k_s grad Th) + gamma_s
+
+    tau_s = mu_s (grad u + grad u^T) + (lambda_s - 2/3 mu_s)(div u) I
+
+with the sign of the stress divergence as SPEC section 1 corrects the paper's eq. 21-22.
+Only the terms the scene's :class:`cfd.scene.Effects` switch on are built: gravity,
+the collisional pressure (inside :func:`cfd.closures.solids_pressure`), the bulk
+viscosity, the conduction flux and the collisional dissipation. Units are SI:
+kg m-3 s-1 (mass), N m-3 (momentum), W m-3 (energy).
+
+The equations are written once, in :func:`steady_residuals`, over a *calculus*: an
+object that says how to take ``grad`` of a quantity. Three calculi serve three uses:
+
+* :data:`JET_CALCULUS` -- forward-mode jets from the network (:mod:`pinn.jets`), the
+  training path;
+* :class:`AutogradCalculus` -- nested reverse-mode autograd with ``create_graph``, the
+  usual PINN way, kept as the reference the jets are tested against;
+* :func:`finite_difference_fields` -- jets built by central differences from a gridded
+  field, so the same residual can be evaluated on the CFD reference (the consistency
+  check between the two stages).
+
+The closures come from :mod:`cfd.closures`, evaluated on whatever type the calculus
+hands them; they are never differentiated by hand.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cfd import closures
+from cfd.scene import Scene
+from pinn import jets
+from pinn.jets import Jet
+from pinn.network import Fields, GranularPINN
+
+EQUATIONS = ("mass", "momentum_x", "momentum_z", "energy")
+
+
+class JetCalculus:
+    """Derivatives read off jets: ``grad`` lowers the order by one."""
+
+    @staticmethod
+    def grad(f):
+        return f.dx, f.dz
+
+    @staticmethod
+    def value(f):
+        return jets.value(f)
+
+    @staticmethod
+    def first_order(f):
+        return f.truncate(1) if isinstance(f, Jet) else f
+
+
+JET_CALCULUS = JetCalculus()
+
+
+class AutogradCalculus:
+    """Derivatives by reverse-mode autograd with respect to ``points`` (N, 2), keeping
+    the graph (``create_graph=True``) so that derivatives of derivatives and the
+    training gradient both exist. Valid because each output depends only on its own
+    point, so the gradient of the sum is the pointwise gradient."""
+
+    def __init__(self, points: torch.Tensor):
+        if not points.requires_grad:
+            raise ValueError("AutogradCalculus needs points with requires_grad=True")
+        self.points = points
+
+    def grad(self, f: torch.Tensor):
+        if not f.requires_grad:
+            zeros = torch.zeros_like(f)
+            return zeros, zeros
+        (gradient,) = torch.autograd.grad(f, self.points, grad_outputs=torch.ones_like(f),
+                                          create_graph=True, allow_unused=True)
+        if gradient is None:
+            zeros = torch.zeros_like(f)
+            return zeros, zeros
+        return gradient[:, 0], gradient[:, 1]
+
+    @staticmethod
+    def value(f):
+        return f
+
+    @staticmethod
+    def first_order(f):
+        return f
+
+
+def steady_residuals(fields: Fields, scene: Scene, calculus, *, terms: bool = False) -> dict:
+    """The four steady residuals (module docstring) at the points of ``fields``.
+
+    ``fields`` holds u_x, u_z, theta_s with second derivatives and eps_s with at least
+    first derivatives, in the calculus's type. Returns ``{equation: residual}``; with
+    ``terms=True`` it returns ``{equation: {term: value}}`` whose values sum to the
+    residual, for judging a residual against the size of its terms.
+    """
+    material, effects = scene.material, scene.effects
+    rho = material.particle_density
+    grad, value, first = calculus.grad, calculus.value, calculus.first_order
+
+    dux_dx, dux_dz = grad(fields.u_x)
+    duz_dx, duz_dz = grad(fields.u_z)
+    dth_dx, dth_dz = grad(fields.theta_s)
+    u_x, u_z = first(fields.u_x), first(fields.u_z)
+    eps, theta = first(fields.eps_s), first(fields.theta_s)
+
+    def ddx(f):
+        return grad(f)[0]
+
+    def ddz(f):
+        return grad(f)[1]
+
+    mass_flux_x = eps * u_x * rho
+    mass_flux_z = eps * u_z * rho
+
+    pressure = closures.solids_pressure(eps, theta, material, effects)
+    mu = closures.shear_viscosity(eps, theta, material)
+    div_u = dux_dx + duz_dz
+    isotropic = mu * div_u * (-2.0 / 3.0)
+    if effects.bulk_viscosity:
+        isotropic = isotropic + closures.bulk_viscosity(eps, theta, material) * div_u
+    tau_xx = mu * dux_dx * 2.0 + isotropic
+    tau_zz = mu * duz_dz * 2.0 + isotropic
+    tau_xz = mu * (dux_dz + duz_dx)
+    dp_dx, dp_dz = grad(pressure)
+
+    momentum_x = {
+        "convection": ddx(mass_flux_x * u_x) + ddz(mass_flux_z * u_x),
+        "pressure": dp_dx,
+        "stress": -(ddx(tau_xx) + ddz(tau_xz)),
+    }
+    momentum_z = {
+        "convection": ddx(mass_flux_x * u_z) + ddz(mass_flux_z * u_z),
+        "pressure": dp_dz,
+        "stress": -(ddx(tau_xz) + ddz(tau_zz)),
+    }
+    if effects.has_gravity:
+        g_x, g_z = effects.gravity
+        weight = value(eps) * rho
+        momentum_x["gravity"] = -(weight * g_x)
+        momentum_z["gravity"] = -(weight * g_z)
+
+    p, txx, tzz, txz = value(pressure), value(tau_xx), value(tau_zz), value(tau_xz)
+    production = (txx - p) * value(dux_dx) + txz * (value(dux_dz) + value(duz_dx)) \
+        + (tzz - p) * value(duz_dz)
+    energy = {
+        "convection": (ddx(mass_flux_x * theta) + ddz(mass_flux_z * theta)) * 1.5,
+        "production": -production,
+    }
+    if effects.conduction:
+        k_s = closures.conductivity(eps, theta, material)
+        energy["conduction"] = -(ddx(k_s * dth_dx) + ddz(k_s * dth_dz))
+    if effects.dissipation:
+        energy["dissipation"] = value(closures.dissipation(eps, theta, material))
+
+    balance = {
+        "mass": {"convection": ddx(mass_flux_x) + ddz(mass_flux_z)},
+        "momentum_x": momentum_x,
+        "momentum_z": momentum_z,
+        "energy": energy,
+    }
+    if terms:
+        return balance
+    return {equation: _sum(parts.values()) for equation, parts in balance.items()}
+
+
+def _sum(values):
+    values = list(values)
+    total = values[0]
+    for item in values[1:]:
+        total = total + item
+    return total
+
+
+def residual_scales(scene: Scene) -> dict[str, float]:
+    """Characteristic scale of each residual (SPEC section 4, paper table 2):
+    rho u0 / L, rho u0^2 / L, rho u0^2 / L, rho u0^3 / L, with u0 the inlet axial
+    velocity, L the channel width and rho the particle density."""
+    rho = scene.material.particle_density
+    u0 = scene.inlet.u_z
+    length = scene.geometry.width
+    return {
+        "mass": rho * u0 / length,
+        "momentum_x": rho * u0 ** 2 / length,
+        "momentum_z": rho * u0 ** 2 / length,
+        "energy": rho * u0 ** 3 / length,
+    }
+
+
+# -- the three ways to get the derivatives -----------------------------------------------
+def jet_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, *, terms: bool = False):
+    """Residuals at ``points`` (N, 2) with forward jets through the network."""
+    return steady_residuals(model.forward_jets(points), scene, JET_CALCULUS, terms=terms)
+
+
+def autograd_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, *, terms: bool = False):
+    """The same residuals with nested reverse-mode autograd: the reference."""
+    if not points.requires_grad:
+        points = points.detach().clone().requires_grad_(True)
+    return steady_residuals(model(points), scene, AutogradCalculus(points), terms=terms)
+
+
+def finite_difference_fields(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray],
+                             dtype: torch.dtype = torch.float64) -> Fields:
+    """Order-2 jets of gridded fields (arrays of shape (len(z), len(x))) by central
+    differences (second order inside, one-sided second order at the edges, numpy's
+    ``gradient`` with ``edge_order=2``); the mixed derivative is d/dz of d/dx. The jets
+    are flattened row-major, so point ``j * len(x) + i`` is ``(x[i], z[j])``."""
+    def jet_of(values: np.ndarray) -> Jet:
+        values = np.asarray(values, dtype=np.float64)
+        f_z, f_x = np.gradient(values, z, x, edge_order=2)
+        f_xz = np.gradient(f_x, z, axis=0, edge_order=2)
+        f_xx = np.gradient(f_x, x, axis=1, edge_order=2)
+        f_zz = np.gradient(f_z, z, axis=0, edge_order=2)
+        stacked = np.stack([values, f_x, f_z, f_xx, f_xz, f_zz]).reshape(6, -1)
+        return Jet(torch.as_tensor(stacked, dtype=dtype))
+
+    return Fields(*(jet_of(fields[name]) for name in Fields._fields))
+
+
+def finite_difference_residuals(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray],
+                                scene: Scene, *, terms: bool = False):
+    """Residuals of a gridded field (e.g. the CFD reference) as arrays of shape
+    (len(z), len(x)); see :func:`finite_difference_fields`."""
+    result = steady_residuals(finite_difference_fields(x, z, fields), scene, JET_CALCULUS, terms=terms)
+    shape = (len(z), len(x))
+
+    def to_grid(item):
+        if isinstance(item, dict):
+            return {key: to_grid(part) for key, part in item.items()}
+        return jets.value(item).reshape(shape).numpy()
+
+    return to_grid(result)

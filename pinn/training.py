@@ -1,0 +1,403 @@
+"""Losses, the dynamic global weight, presets and budgets, and the training loop.
+
+Loss (paper eqs. 24-29, SPEC section 4)::
+
+    Loss = w_phy (L_mass + L_mom_x + L_mom_z + L_energy) + w_data L_data
+
+    L_eq   = mean over collocation points of (e_eq / scale_eq)^2,
+             scales rho u0/L, rho u0^2/L, rho u0^2/L, rho u0^3/L (pinn.residuals.residual_scales)
+    L_data = mean over probes of ((u_x - u_x')/u0)^2 + ((u_z - u_z')/u0)^2 + (eps - eps')^2
+                                 + lambda_Th ((Th - Th')/u0^2)^2,   lambda_Th = u0^2 / Th'
+
+(primes: the probe data). Dynamic global weight (paper eq. 31, Li et al. 2022)::
+
+    w_data(k) = w_min + (w_max - w_min) / (1 + exp(beta (k/K - c))),   w_phy = 1 - w_data
+
+with w_max 0.7, w_min 0.3, beta 10, c 0.5, k the iteration and K the budget's total.
+
+A :class:`Preset` is an optimisation recipe (learning-rate schedule, collocation
+minibatch); a :class:`Budget` is a preset run for a number of iterations. The loop,
+:func:`train`, never touches a file: it hands its complete state (weights, optimiser
+state, RNG state, history) to a ``checkpoint`` callable and accepts one back to resume;
+because the learning rate is a pure function of the iteration and the minibatches come
+from one seeded generator whose state is part of that state, a resumed run repeats an
+uninterrupted one exactly. A non-finite loss or gradient never reaches the weights:
+the loop restores the last good in-memory snapshot, halves the learning rate and
+records the event in the history.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from cfd.errors import SolverFailure
+from cfd.scene import Scene
+from pinn.network import Fields, GranularPINN
+from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
+
+PHYSICS_TERMS = tuple(f"loss_{equation}" for equation in EQUATIONS)
+DATA_TERMS = ("loss_data_u_x", "loss_data_u_z", "loss_data_eps_s", "loss_data_theta_s")
+LOSS_TERMS = PHYSICS_TERMS + ("loss_data",) + DATA_TERMS + ("loss",)
+#: Floor on the probe temperature in lambda_Th = u0^2 / Th' (m2 s-2), so that a zero
+#: temperature in a foreign probe file cannot make the weight infinite.
+TEMPERATURE_WEIGHT_FLOOR = 1e-12
+
+
+@dataclass(frozen=True)
+class DynamicWeight:
+    """The paper's sigmoid schedule of w_data (eq. 31); see the module docstring."""
+
+    w_max: float = 0.7
+    w_min: float = 0.3
+    beta: float = 10.0
+    c: float = 0.5
+
+    def data_weight(self, step: int, total: int) -> float:
+        progress = step / max(total, 1)
+        return self.w_min + (self.w_max - self.w_min) / (1.0 + math.exp(self.beta * (progress - self.c)))
+
+
+@dataclass(frozen=True)
+class Preset:
+    """An optimisation recipe.
+
+    ``schedule``: "constant" (``learning_rate`` throughout) or "exponential" (geometric
+    decay from ``learning_rate`` to ``final_learning_rate`` over the run), after
+    ``warmup`` iterations of linear ramp. ``batch_size``: collocation points per step,
+    drawn uniformly with replacement from all cell centres (None: every cell centre
+    every step, the paper's full batch).
+    """
+
+    name: str
+    learning_rate: float
+    schedule: str = "constant"
+    final_learning_rate: float | None = None
+    batch_size: int | None = None
+    warmup: int = 0
+    weight: DynamicWeight = field(default_factory=DynamicWeight)
+
+    def learning_rate_at(self, step: int, total: int) -> float:
+        if self.warmup and step < self.warmup:
+            return self.learning_rate * (step + 1) / self.warmup
+        if self.schedule == "constant":
+            return self.learning_rate
+        if self.schedule == "exponential":
+            progress = min(step / max(total, 1), 1.0)
+            return self.learning_rate * (self.final_learning_rate / self.learning_rate) ** progress
+        raise ValueError(f"unknown learning-rate schedule {self.schedule!r}")
+
+
+PRESETS = {
+    # The paper: Adam at 1e-4, constant, every collocation point every step.
+    "paper": Preset("paper", 1e-4),
+    # Measured faster recipe (see the note in the issue): a higher initial rate with
+    # geometric decay, on random minibatches of collocation points.
+    "fast": Preset("fast", 2e-3, schedule="exponential", final_learning_rate=2e-5,
+                   batch_size=4096, warmup=100),
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A preset run for ``iterations`` steps; ``checkpoint_every`` steps between
+    checkpoints, ``monitor_seconds`` of wall time between accuracy records."""
+
+    name: str
+    preset: str
+    iterations: int
+    checkpoint_every: int = 500
+    monitor_seconds: float = 30.0
+    log_every: int = 25
+
+    def settings(self) -> dict:
+        """Everything that determines the result, for provenance and up-to-date checks."""
+        return {"budget": asdict(self), "preset": asdict(PRESETS[self.preset])}
+
+
+BUDGETS = {
+    "quick": Budget("quick", "fast", iterations=2000, checkpoint_every=500, monitor_seconds=15.0),
+    "default": Budget("default", "fast", iterations=12000, checkpoint_every=1000, monitor_seconds=30.0),
+    "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0),
+}
+
+
+# -- the problem --------------------------------------------------------------------------
+@dataclass
+class TrainingProblem:
+    """Tensors of one inverse problem: collocation points (M, 2) in m, probe points
+    (P, 2) in m and probe values (P, 4) in the order u_x, u_z, eps_s, theta_s."""
+
+    scene: Scene
+    collocation: torch.Tensor
+    probe_points: torch.Tensor
+    probe_values: torch.Tensor
+
+    @classmethod
+    def from_arrays(cls, scene: Scene, collocation: np.ndarray, probe_points: np.ndarray,
+                    probe_values: np.ndarray, dtype: torch.dtype = torch.float32,
+                    device: str | torch.device = "cpu") -> "TrainingProblem":
+        def tensor(array):
+            return torch.as_tensor(np.asarray(array, dtype=np.float64), dtype=dtype, device=device)
+
+        return cls(scene, tensor(collocation), tensor(probe_points), tensor(probe_values))
+
+    @property
+    def temperature_weight(self) -> torch.Tensor:
+        """lambda_Th = u0^2 / Th' per probe (paper eq. 30), with Th' floored at 1e-12."""
+        u0 = self.scene.inlet.u_z
+        return u0 ** 2 / self.probe_values[:, 3].clamp(min=TEMPERATURE_WEIGHT_FLOOR)
+
+
+def physics_losses(model: GranularPINN, points: torch.Tensor, scene: Scene,
+                   residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
+    """Mean squared dimensionless residuals at ``points``; ``residuals_of`` is
+    :func:`pinn.residuals.jet_residuals` (training) or ``autograd_residuals`` (reference)."""
+    residuals = residuals_of(model, points, scene)
+    scales = residual_scales(scene)
+    return {f"loss_{eq}": ((residuals[eq] / scales[eq]) ** 2).mean() for eq in EQUATIONS}
+
+
+def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torch.Tensor]:
+    """The four parts of L_data (means over probes) and their sum."""
+    u0 = problem.scene.inlet.u_z
+    fields = model(problem.probe_points)
+    data = problem.probe_values
+    parts = {
+        "loss_data_u_x": (((fields.u_x - data[:, 0]) / u0) ** 2).mean(),
+        "loss_data_u_z": (((fields.u_z - data[:, 1]) / u0) ** 2).mean(),
+        "loss_data_eps_s": ((fields.eps_s - data[:, 2]) ** 2).mean(),
+        "loss_data_theta_s": (problem.temperature_weight * ((fields.theta_s - data[:, 3]) / u0 ** 2) ** 2).mean(),
+    }
+    parts["loss_data"] = parts["loss_data_u_x"] + parts["loss_data_u_z"] + parts["loss_data_eps_s"] \
+        + parts["loss_data_theta_s"]
+    return parts
+
+
+def total_loss(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
+               w_data: float, residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
+    """Every loss term and ``loss`` = w_phy sum(L_phys) + w_data L_data."""
+    terms = physics_losses(model, points, problem.scene, residuals_of)
+    terms.update(data_losses(model, problem))
+    physics = terms["loss_mass"] + terms["loss_momentum_x"] + terms["loss_momentum_z"] + terms["loss_energy"]
+    terms["loss"] = (1.0 - w_data) * physics + w_data * terms["loss_data"]
+    return terms
+
+
+@torch.no_grad()
+def predict(model: GranularPINN, points: torch.Tensor, batch: int = 16384) -> dict[str, np.ndarray]:
+    """Values of the four fields at ``points`` (N, 2), as float64 numpy arrays."""
+    chunks = [model(points[start:start + batch]) for start in range(0, points.shape[0], batch)]
+    return {name: torch.cat([getattr(c, name) for c in chunks]).double().cpu().numpy()
+            for name in Fields._fields}
+
+
+# -- the loop -----------------------------------------------------------------------------
+@dataclass
+class TrainingResult:
+    """What a finished (or stopped) run returns; ``state`` is the final checkpoint state."""
+
+    state: dict
+    iterations: int
+    wall_s: float
+
+
+def new_history() -> dict[str, list]:
+    """Empty history: per-log-step loss terms, per-monitor accuracy, events."""
+    return {
+        "log": {key: [] for key in ("step", "wall_s", "learning_rate", "w_data", *LOSS_TERMS)},
+        "monitor": {"step": [], "wall_s": []},
+        "events": {"step": [], "restored_to": [], "learning_rate_factor": [], "reason": []},
+    }
+
+
+def make_optimizer(model: GranularPINN, preset: Preset) -> torch.optim.Optimizer:
+    return torch.optim.Adam(model.parameters(), lr=preset.learning_rate)
+
+
+def _snapshot(model, optimizer, generator, step, lr_factor) -> dict:
+    return {
+        "model": copy.deepcopy(model.state_dict()),
+        "optimizer": copy.deepcopy(optimizer.state_dict()),
+        "generator": generator.get_state().clone(),
+        "step": step,
+        "lr_factor": lr_factor,
+    }
+
+
+def _all_finite(tensors) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in tensors if t is not None)
+
+
+def train(
+    model: GranularPINN,
+    problem: TrainingProblem,
+    budget: Budget,
+    *,
+    seed: int = 0,
+    state: dict | None = None,
+    checkpoint: Callable[[dict], None] | None = None,
+    monitor: Callable[[GranularPINN], dict[str, float]] | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+    snapshot_every: int = 100,
+    max_failures: int = 8,
+) -> TrainingResult:
+    """Train ``model`` on ``problem`` for ``budget.iterations`` steps of ``budget.preset``.
+
+    ``state``: a state from an earlier ``checkpoint`` call to resume from.
+    ``checkpoint(state)``: called every ``budget.checkpoint_every`` steps and at the end.
+    ``monitor(model) -> {name: value}``: called about every ``budget.monitor_seconds``
+    of wall time and at the end; its numbers go into ``history['monitor']``.
+    ``stop_after``: stop (with a checkpoint) after this many steps in total, as an
+    interruption would; the rest of the schedule is unchanged.
+    """
+    preset = PRESETS[budget.preset]
+    total = budget.iterations
+    optimizer = make_optimizer(model, preset)
+    generator = torch.Generator(device="cpu").manual_seed(seed)
+    n_collocation = problem.collocation.shape[0]
+    batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
+
+    step, lr_factor, wall_offset = 0, 1.0, 0.0
+    history = new_history()
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        step, lr_factor = int(state["step"]), float(state["lr_factor"])
+        wall_offset = float(state["wall_s"])
+        history = copy.deepcopy(state["history"])
+
+    started = time.perf_counter()
+
+    def wall() -> float:
+        return wall_offset + time.perf_counter() - started
+
+    def full_state() -> dict:
+        return {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            "step": step,
+            "lr_factor": lr_factor,
+            "wall_s": wall(),
+            "history": history,
+            "seed": seed,
+            "budget": budget.name,
+            "preset": preset.name,
+            "iterations": total,
+        }
+
+    def record_monitor() -> None:
+        if monitor is None:
+            return
+        was_training = model.training
+        model.eval()
+        numbers = monitor(model)
+        model.train(was_training)
+        history["monitor"]["step"].append(step)
+        history["monitor"]["wall_s"].append(wall())
+        for key, number in numbers.items():
+            history["monitor"].setdefault(key, []).append(float(number))
+
+    end = total if stop_after is None else min(total, stop_after)
+    snapshot = _snapshot(model, optimizer, generator, step, lr_factor)
+    failures = 0
+    last_monitor = time.perf_counter()
+    if monitor is not None and not history["monitor"]["step"]:
+        record_monitor()
+        last_monitor = time.perf_counter()
+
+    bar = None
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=step, desc=f"train {budget.name}", unit="it", dynamic_ncols=True,
+                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    try:
+        while step < end:
+            w_data = preset.weight.data_weight(step, total)
+            learning_rate = preset.learning_rate_at(step, total) * lr_factor
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate
+            if batch is None:
+                points = problem.collocation
+            else:
+                index = torch.randint(n_collocation, (batch,), generator=generator)
+                points = problem.collocation[index.to(problem.collocation.device)]
+            optimizer.zero_grad(set_to_none=True)
+            terms = total_loss(model, problem, points, w_data)
+            loss = terms["loss"]
+            finite = bool(torch.isfinite(loss))
+            if finite:
+                loss.backward()
+                finite = _all_finite(p.grad for p in model.parameters())
+            if not finite:
+                failures += 1
+                if failures > max_failures:
+                    raise SolverFailure(
+                        f"PINN training ({budget.name}): loss or gradient non-finite {failures} times "
+                        f"in a row at step {step} even at learning-rate factor {lr_factor:g}")
+                model.load_state_dict(snapshot["model"])
+                optimizer.load_state_dict(snapshot["optimizer"])
+                generator.set_state(snapshot["generator"])
+                lr_factor = snapshot["lr_factor"] * 0.5 ** failures
+                history["events"]["step"].append(step)
+                history["events"]["restored_to"].append(snapshot["step"])
+                history["events"]["learning_rate_factor"].append(lr_factor)
+                history["events"]["reason"].append("non-finite loss or gradient")
+                step = snapshot["step"]
+                if bar is not None:
+                    bar.n = step
+                    bar.write(f"non-finite loss: restored step {step}, learning-rate factor {lr_factor:g}")
+                continue
+            optimizer.step()
+            step += 1
+            if failures and step > snapshot["step"] + snapshot_every:
+                failures = 0
+            if step % snapshot_every == 0:
+                snapshot = _snapshot(model, optimizer, generator, step, lr_factor)
+
+            if step % budget.log_every == 0 or step == end:
+                log = history["log"]
+                log["step"].append(step)
+                log["wall_s"].append(wall())
+                log["learning_rate"].append(learning_rate)
+                log["w_data"].append(w_data)
+                for key in LOSS_TERMS:
+                    log[key].append(float(terms[key].detach()))
+                if bar is not None:
+                    bar.set_postfix({
+                        "loss": f"{log['loss'][-1]:.3e}",
+                        "mass": f"{log['loss_mass'][-1]:.2e}",
+                        "mom": f"{log['loss_momentum_x'][-1] + log['loss_momentum_z'][-1]:.2e}",
+                        "energy": f"{log['loss_energy'][-1]:.2e}",
+                        "data": f"{log['loss_data'][-1]:.2e}",
+                        "w_data": f"{w_data:.3f}",
+                    }, refresh=False)
+            if bar is not None:
+                bar.update(1)
+            if monitor is not None and time.perf_counter() - last_monitor >= budget.monitor_seconds:
+                record_monitor()
+                last_monitor = time.perf_counter()
+            if checkpoint is not None and step % budget.checkpoint_every == 0 and step < end:
+                checkpoint(full_state())
+    finally:
+        if bar is not None:
+            bar.close()
+
+    if monitor is not None and (not history["monitor"]["step"] or history["monitor"]["step"][-1] != step):
+        record_monitor()
+    final = full_state()
+    if checkpoint is not None:
+        checkpoint(final)
+    return TrainingResult(final, step, final["wall_s"])

@@ -1,0 +1,100 @@
+"""``pipeline bench pinn``: milliseconds per full PINN training step, jets against
+nested autograd, measured interleaved in one process.
+
+A step is what :func:`pinn.training.train` does once: the forward pass, the four
+residuals at ``--points`` collocation points, the data loss at 640 probes, the
+backward pass and an Adam update. The two implementations train two copies of one
+network on the same points; blocks of steps alternate between them so that a change in
+the machine's load hits both alike. The figure is the median over blocks. One JSON line
+goes to stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from cfd.scene import load_scene
+from pinn.network import GranularPINN
+from pinn.residuals import autograd_residuals, jet_residuals
+from pinn.training import TrainingProblem, total_loss
+
+BLOCKS = 6
+STEPS_PER_BLOCK = 3
+PROBES = 640
+
+
+def _problem(scene, points: int, dtype: torch.dtype, seed: int) -> TrainingProblem:
+    rng = np.random.default_rng(seed)
+    width, height = scene.geometry.width, scene.geometry.height
+
+    def uniform(n):
+        return np.stack([rng.uniform(-width / 2, width / 2, n), rng.uniform(0.0, height, n)], axis=1)
+
+    probe_points = uniform(PROBES)
+    probe_values = np.stack([
+        0.05 * rng.standard_normal(PROBES), rng.uniform(0.5, 2.0, PROBES),
+        rng.uniform(0.01, 0.5, PROBES), rng.uniform(1e-4, 1e-2, PROBES)], axis=1)
+    return TrainingProblem.from_arrays(scene, uniform(points), probe_points, probe_values, dtype=dtype)
+
+
+def _stepper(model: GranularPINN, problem: TrainingProblem, residuals_of):
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        total_loss(model, problem, problem.collocation, 0.5, residuals_of)["loss"].backward()
+        optimizer.step()
+
+    return step
+
+
+def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe", seed: int = 0,
+            blocks: int = BLOCKS, steps_per_block: int = STEPS_PER_BLOCK) -> dict:
+    """Interleaved per-step timings (ms) of the jet and the nested-autograd steps."""
+    torch_dtype = getattr(torch, dtype)
+    scene = load_scene(scene_name)
+    problem = _problem(scene, points, torch_dtype, seed)
+    jet_model = GranularPINN.for_scene(scene, generator=torch.Generator().manual_seed(seed)).to(torch_dtype)
+    autograd_model = GranularPINN.for_scene(scene).to(torch_dtype)
+    autograd_model.load_state_dict(jet_model.state_dict())
+    steppers = {"jet": _stepper(jet_model, problem, jet_residuals),
+                "autograd": _stepper(autograd_model, problem, autograd_residuals)}
+    for step in steppers.values():  # warm-up: allocator, first-call overheads
+        step()
+    times: dict[str, list[float]] = {name: [] for name in steppers}
+    for _ in range(blocks):
+        for name, step in steppers.items():
+            started = time.perf_counter()
+            for _ in range(steps_per_block):
+                step()
+            times[name].append((time.perf_counter() - started) / steps_per_block * 1e3)
+    jet_ms = statistics.median(times["jet"])
+    autograd_ms = statistics.median(times["autograd"])
+    return {
+        "bench": "pinn training step",
+        "points": points,
+        "dtype": dtype,
+        "threads": torch.get_num_threads(),
+        "jet_ms": round(jet_ms, 2),
+        "autograd_ms": round(autograd_ms, 2),
+        "speedup": round(autograd_ms / jet_ms, 2),
+        "blocks": blocks,
+        "steps_per_block": steps_per_block,
+        "jet_ms_blocks": [round(t, 1) for t in times["jet"]],
+        "autograd_ms_blocks": [round(t, 1) for t in times["autograd"]],
+        "torch": torch.__version__,
+    }
+
+
+def pinn_main(args) -> int:
+    """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64]``."""
+    from pipeline.train_stage import pick_threads
+
+    torch.set_num_threads(pick_threads(getattr(args, "threads", None)))
+    print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype))))
+    return 0

@@ -1,0 +1,462 @@
+"""``pipeline run train``: train the PINN from probes, write model.h5 and reconstruction.nc.
+
+Inputs: the scene (material, effects, geometry), the reference field file (its grid
+gives the collocation points -- every cell centre -- and its fields score the
+reconstruction as training goes), and the probes (``probes.nc``: dim ``probe``,
+variables ``x``, ``z`` in m and ``u_x``, ``u_z``, ``eps_s``, ``theta_s``). When no probes
+file is there yet, the probes are taken straight off the reference (SPEC section 3:
+nearest cell-centre rows, no interpolation).
+
+Outputs, in ``results/<scene>/<probes>/``:
+
+* ``model.h5`` (HDF5 via h5py, written atomically every ``checkpoint_every`` steps and
+  at the end): weights, optimiser state, RNG state, the loss-term history with weights
+  and wall time, the full-field L2 of the nine SPEC section 5 quantities against the
+  reference about every ``monitor_seconds`` of wall time, and the settings hash. The
+  file holds only arrays, numbers and JSON text; loading it never unpickles anything.
+* ``reconstruction.nc``: the four fields and the derived fields (through the shared
+  closures) on the reference grid, SPEC section 6, with provenance attributes.
+
+A stage is up to date (:func:`is_up_to_date`) when both files exist and the
+reconstruction's ``settings_sha256`` matches the hash of the scene, the reference and
+probe file contents, the budget (with its preset), the seed and the device.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import xarray as xr
+
+from cfd.errors import BadInput
+from cfd.scene import Scene, load_scene
+from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
+from pinn.training import BUDGETS, Budget, TrainingProblem, predict, train
+from pipeline import io
+from pipeline.score import l2_relative_error
+
+MODEL_FILE = "model.h5"
+RECONSTRUCTION_FILE = "reconstruction.nc"
+PROBE_VARIABLES = ("u_x", "u_z", "eps_s", "theta_s")
+#: Bumped when a change in the code makes old outputs stale.
+STAGE_VERSION = "train-1"
+CHECKPOINT_FORMAT = "granular-pinn model.h5 v1"
+
+
+# -- inputs -------------------------------------------------------------------------------
+def resolve_budget(budget: str | Budget) -> Budget:
+    if isinstance(budget, Budget):
+        return budget
+    if budget not in BUDGETS:
+        raise BadInput(f"--budget: unknown budget {budget!r} (known: {', '.join(BUDGETS)})")
+    return BUDGETS[budget]
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            raise BadInput(f"--device cuda: torch {torch.__version__} sees no CUDA device "
+                           f"(built with CUDA: {torch.version.cuda or 'no'}); use --device cpu")
+        return torch.device("cuda")
+    if device != "cpu":
+        raise BadInput(f"--device: expected cpu or cuda, got {device!r}")
+    return torch.device("cpu")
+
+
+def pick_threads(threads: int | None = None) -> int:
+    """Torch threads for training: ``threads``, else $GRANULAR_PINN_THREADS, else every
+    core on an idle machine and one on a busy one (1-minute load >= 1). Measured on the
+    2-core machine with two other jobs running: one thread 3.6 s, two threads 13.3 s for
+    the same 16 steps, because OpenMP threads that share a core with another process
+    spin-wait on each other."""
+    if threads is None:
+        threads = int(os.environ.get("GRANULAR_PINN_THREADS", "0")) or None
+    if threads is None:
+        cores = os.cpu_count() or 1
+        threads = 1 if os.getloadavg()[0] >= 1.0 else cores
+    return max(1, int(threads))
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _probes_from_reference(reference: xr.Dataset, strategy: str, seed: int) -> xr.Dataset:
+    """Probes taken off the reference: the sampler's ``sample_probes`` when it exists,
+    else the fixed-height sets here (nearest cell-centre row per height, every x)."""
+    from pipeline import sample
+
+    if hasattr(sample, "sample_probes"):
+        return sample.sample_probes(reference, strategy, seed=seed)
+    if strategy not in sample.HEIGHTS:
+        raise BadInput(f"--probes {strategy}: no probes file and no sampler for this strategy yet; "
+                       f"run `pipeline run sample --probes {strategy}` first")
+    z = reference[io.Z].values
+    rows = sorted({int(np.argmin(np.abs(z - height))) for height in sample.HEIGHTS[strategy]})
+    picked = reference.isel({io.Z: rows})
+    xx, zz = np.meshgrid(picked[io.X].values, picked[io.Z].values)
+    data = {name: (io.PROBE, picked[name].values.ravel()) for name in PROBE_VARIABLES}
+    data["x"] = (io.PROBE, xx.ravel())
+    data["z"] = (io.PROBE, zz.ravel())
+    return xr.Dataset(data, attrs={"strategy": strategy})
+
+
+def _read_probes(path: Path) -> xr.Dataset:
+    from pipeline import sample
+
+    if hasattr(sample, "read_probes"):
+        return sample.read_probes(path)
+    probes = io.open_dataset(path)
+    for name in ("x", "z", *PROBE_VARIABLES):
+        if name not in probes:
+            raise BadInput(f"{path}: variable '{name}' is missing from the probes file")
+    return probes
+
+
+def _probe_arrays(probes: xr.Dataset, origin: str) -> tuple[np.ndarray, np.ndarray]:
+    points = np.stack([probes["x"].values, probes["z"].values], axis=1).astype(np.float64)
+    values = np.stack([probes[name].values for name in PROBE_VARIABLES], axis=1).astype(np.float64)
+    if points.shape[0] == 0:
+        raise BadInput(f"{origin}: no probe points")
+    if not np.all(np.isfinite(values)) or not np.all(np.isfinite(points)):
+        raise BadInput(f"{origin}: probe data has NaN or inf values")
+    if values[:, 3].min() <= 0.0:
+        raise BadInput(f"{origin}: variable 'theta_s' must be positive at every probe "
+                       f"(the data weight is u0^2 / theta_s); min {values[:, 3].min():.3g}")
+    return points, values
+
+
+def _probe_label(probes_path: Path | None, default: str) -> str:
+    """The probe set's name: the probes file's ``strategy`` attribute when there is one."""
+    if probes_path is not None and Path(probes_path).is_file():
+        try:
+            return str(io.open_dataset(probes_path).attrs.get("strategy", default))
+        except BadInput:
+            return default
+    return default
+
+
+def collocation_points(reference: xr.Dataset) -> np.ndarray:
+    """Every cell centre of the reference grid, row-major: point ``j * nx + i`` is (x_i, z_j)."""
+    xx, zz = np.meshgrid(reference[io.X].values, reference[io.Z].values)
+    return np.stack([xx.ravel(), zz.ravel()], axis=1)
+
+
+def reference_scored_fields(reference: xr.Dataset, scene: Scene) -> dict[str, np.ndarray]:
+    """The nine scored quantities of the reference; derived fields from the file when it
+    has them, else through the shared closures."""
+    fields = {name: reference[name].values.astype(np.float64) for name in io.PRIMARY}
+    derived = io.add_derived(fields, scene.material)
+    return {name: (reference[name].values.astype(np.float64) if name in reference else derived[name])
+            for name in io.SCORED}
+
+
+def full_field_errors(model: GranularPINN, points: torch.Tensor, shape: tuple[int, int],
+                      truth: dict[str, np.ndarray], scene: Scene) -> dict[str, float]:
+    """Full-field L2 relative error (SPEC section 5) of the nine quantities."""
+    predicted = reconstructed_fields(model, points, shape, scene)
+    return {f"l2_{name}": l2_relative_error(predicted[name], truth[name]) for name in io.SCORED}
+
+
+def reconstructed_fields(model: GranularPINN, points: torch.Tensor, shape: tuple[int, int],
+                         scene: Scene) -> dict[str, np.ndarray]:
+    values = predict(model, points)
+    primary = {name: values[name].reshape(shape) for name in io.PRIMARY}
+    return io.add_derived(primary, scene.material)
+
+
+# -- settings and up-to-date --------------------------------------------------------------
+def training_settings(scene: Scene, reference_path: Path, probes_path: Path | None, budget: Budget,
+                      device: str, seed: int, probes: str) -> dict:
+    """Everything the result depends on; its hash is the stage's cache key."""
+    has_probes_file = probes_path is not None and Path(probes_path).is_file()
+    probes = _probe_label(probes_path, probes)
+    return {
+        "stage": STAGE_VERSION,
+        "scene_sha256": scene.content_hash,
+        "reference_sha256": _file_sha256(Path(reference_path)),
+        "probes": probes,
+        "probes_sha256": _file_sha256(Path(probes_path)) if has_probes_file else f"from reference: {probes}",
+        "network": {"hidden_layers": HIDDEN_LAYERS, "hidden_width": HIDDEN_WIDTH},
+        **budget.settings(),
+        "device": device,
+        "seed": seed,
+    }
+
+
+def settings_hash(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+
+
+def is_up_to_date(scene: Scene | str, reference_path: Path, probes_path: Path | None, out_dir: Path,
+                  budget: str | Budget = "default", device: str = "cpu", *, seed: int = 0,
+                  probes: str = "heights8") -> bool:
+    """True when model.h5 and reconstruction.nc exist in ``out_dir`` and were made from
+    the same scene, reference, probes, budget, device and seed."""
+    scene = load_scene(scene) if isinstance(scene, str) else scene
+    out_dir = Path(out_dir)
+    reconstruction = out_dir / RECONSTRUCTION_FILE
+    if not (reconstruction.is_file() and (out_dir / MODEL_FILE).is_file() and Path(reference_path).is_file()):
+        return False
+    try:
+        recorded = io.open_dataset(reconstruction).attrs.get("settings_sha256")
+    except BadInput:
+        return False
+    wanted = settings_hash(training_settings(scene, Path(reference_path), probes_path,
+                                             resolve_budget(budget), device, seed, probes))
+    return recorded == wanted
+
+
+# -- model.h5: a pickle-free tree of groups, datasets and JSON attributes -----------------
+def _encode(group: h5py.Group, tree: dict) -> None:
+    group.attrs["__kind__"] = "dict"
+    keys = []
+    for key, value in tree.items():
+        name = f"k{len(keys)}"
+        keys.append([type(key).__name__, key])
+        if isinstance(value, torch.Tensor):
+            array = value.detach().cpu()
+            dataset = group.create_dataset(name, data=array.numpy())
+            dataset.attrs["__kind__"] = "tensor"
+            dataset.attrs["dtype"] = str(array.dtype).removeprefix("torch.")
+        elif isinstance(value, np.ndarray):
+            dataset = group.create_dataset(name, data=value)
+            dataset.attrs["__kind__"] = "ndarray"
+        elif isinstance(value, dict):
+            _encode(group.create_group(name), value)
+        elif isinstance(value, (list, tuple)) and value and all(
+                isinstance(item, (int, float)) and not isinstance(item, bool) for item in value):
+            integer = all(isinstance(item, int) for item in value)
+            dataset = group.create_dataset(name, data=np.asarray(value, dtype=np.int64 if integer else np.float64))
+            dataset.attrs["__kind__"] = "tuple" if isinstance(value, tuple) else "list"
+        elif isinstance(value, (list, tuple)) and any(isinstance(item, (dict, torch.Tensor)) for item in value):
+            sub = group.create_group(name)
+            _encode(sub, {index: item for index, item in enumerate(value)})
+            sub.attrs["__kind__"] = "tuple" if isinstance(value, tuple) else "list"
+        else:
+            group.attrs[name] = json.dumps(_jsonable(value))
+    group.attrs["__keys__"] = json.dumps(keys)
+
+
+def _jsonable(value):
+    if isinstance(value, tuple):
+        return {"__tuple__": [_jsonable(item) for item in value]}
+    if isinstance(value, list):
+        return [_jsonable(item) for item in value]
+    if isinstance(value, (np.integer, np.floating)):
+        return value.item()
+    return value
+
+
+def _unjson(value):
+    if isinstance(value, dict) and set(value) == {"__tuple__"}:
+        return tuple(_unjson(item) for item in value["__tuple__"])
+    if isinstance(value, list):
+        return [_unjson(item) for item in value]
+    return value
+
+
+def _decode(group: h5py.Group):
+    keys = json.loads(group.attrs["__keys__"])
+    tree = {}
+    for index, (key_type, key) in enumerate(keys):
+        name = f"k{index}"
+        key = int(key) if key_type == "int" else key
+        if name in group:
+            item = group[name]
+            kind = item.attrs["__kind__"]
+            if isinstance(item, h5py.Group):
+                value = _decode(item)
+            elif kind == "tensor":
+                value = torch.from_numpy(np.array(item[()])).to(getattr(torch, item.attrs["dtype"]))
+            elif kind == "ndarray":
+                value = np.array(item[()])
+            else:
+                value = item[()].tolist()
+                value = tuple(value) if kind == "tuple" else value
+        else:
+            value = _unjson(json.loads(group.attrs[name]))
+        tree[key] = value
+    kind = group.attrs["__kind__"]
+    if kind in ("list", "tuple"):
+        items = [tree[index] for index in range(len(tree))]
+        return tuple(items) if kind == "tuple" else items
+    return tree
+
+
+def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = False) -> Path:
+    """Write a training state to ``path`` atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(handle)
+    try:
+        with h5py.File(temporary, "w") as file:
+            file.attrs["format"] = CHECKPOINT_FORMAT
+            file.attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+            file.attrs["settings_sha256"] = settings_hash(settings)
+            file.attrs["complete"] = bool(complete)
+            file.attrs["written"] = io.now_utc()
+            _encode(file.create_group("state"), state)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_checkpoint(path: Path) -> tuple[dict, dict]:
+    """(state, file attributes) from a model.h5; arrays and JSON only, nothing unpickled."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as file:
+            if file.attrs.get("format") != CHECKPOINT_FORMAT:
+                raise BadInput(f"{path}: not a granular-pinn model.h5 (format {file.attrs.get('format')!r})")
+            attrs = {key: (value.item() if isinstance(value, np.generic) else value)
+                     for key, value in file.attrs.items()}
+            state = _decode(file["state"])
+    except OSError as error:
+        raise BadInput(f"{path}: not a readable HDF5 file ({error})") from None
+    return state, attrs
+
+
+def load_model(path: Path, scene: Scene) -> GranularPINN:
+    """The trained network from a model.h5."""
+    state, _ = read_checkpoint(path)
+    model = GranularPINN.for_scene(scene)
+    model.load_state_dict(state["model"])
+    return model
+
+
+# -- the stage ----------------------------------------------------------------------------
+def run_train(
+    scene: Scene | str,
+    reference_path: Path,
+    probes_path: Path | None,
+    out_dir: Path,
+    budget: str | Budget = "default",
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    *,
+    seed: int = 0,
+    probes: str = "heights8",
+    stop_after: int | None = None,
+    threads: int | None = None,
+) -> Path:
+    """Train and write ``out_dir/model.h5`` and ``out_dir/reconstruction.nc``; returns
+    the reconstruction's path. ``probes`` names the probe set (and is the strategy used
+    when ``probes_path`` is None or missing); ``stop_after`` interrupts after that many
+    steps, leaving a resumable checkpoint; ``threads``: see :func:`pick_threads`."""
+    scene = load_scene(scene) if isinstance(scene, str) else scene
+    threads = pick_threads(threads)
+    torch.set_num_threads(threads)
+    budget = resolve_budget(budget)
+    torch_device = resolve_device(device)
+    reference_path, out_dir = Path(reference_path), Path(out_dir)
+    reference = io.read_field(reference_path)
+
+    if probes_path is not None and Path(probes_path).is_file():
+        probe_data = _read_probes(Path(probes_path))
+        probes_origin = str(probes_path)
+        probes = str(probe_data.attrs.get("strategy", probes))
+    else:
+        probe_data = _probes_from_reference(reference, probes, seed)
+        probes_origin = f"{reference_path} ({probes}, taken off the reference)"
+    probe_points, probe_values = _probe_arrays(probe_data, probes_origin)
+
+    settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
+    digest = settings_hash(settings)
+    model_path = out_dir / MODEL_FILE
+
+    collocation = collocation_points(reference)
+    shape = (reference.sizes[io.Z], reference.sizes[io.X])
+    problem = TrainingProblem.from_arrays(scene, collocation, probe_points, probe_values, device=torch_device)
+    truth = reference_scored_fields(reference, scene)
+    generator = torch.Generator().manual_seed(seed)
+    model = GranularPINN.for_scene(scene, generator=generator).to(torch_device)
+
+    state = None
+    if resume and model_path.is_file():
+        state, attrs = read_checkpoint(model_path)
+        if attrs.get("settings_sha256") != digest:
+            print(f"pipeline: {model_path} was made with other settings; training from the start",
+                  file=sys.stderr)
+            state = None
+        else:
+            state["model"] = {k: v.to(torch_device) for k, v in state["model"].items()}
+
+    def checkpoint(training_state: dict) -> None:
+        complete = training_state["step"] >= budget.iterations
+        write_checkpoint(training_state, model_path, settings, complete=complete)
+
+    def monitor(network: GranularPINN) -> dict[str, float]:
+        return full_field_errors(network, problem.collocation, shape, truth, scene)
+
+    result = train(model, problem, budget, seed=seed, state=state, checkpoint=checkpoint,
+                   monitor=monitor, progress=progress, stop_after=stop_after)
+
+    fields = reconstructed_fields(model, problem.collocation, shape, scene)
+    errors = {name: result.state["history"]["monitor"][f"l2_{name}"][-1] for name in io.SCORED}
+    dataset = io.field_dataset(
+        reference[io.X].values, reference[io.Z].values, fields,
+        title=f"PINN reconstruction of scene {scene.name} from {probes} probes",
+        source=f"granular-pinn {io.project_version()} pinn ({HIDDEN_LAYERS}x{HIDDEN_WIDTH} tanh MLP, "
+               f"forward Taylor-jet residuals)",
+        history=f"pipeline run train --budget {budget.name} --probes {probes} "
+                f"({result.iterations} of {budget.iterations} iterations)",
+        attrs={
+            **io.scene_attributes(scene),
+            "reference": str(reference_path),
+            "reference_sha256": settings["reference_sha256"],
+            "probes": probes,
+            "probes_source": probes_origin,
+            "probe_count": int(probe_points.shape[0]),
+            "budget": budget.name,
+            "preset": budget.preset,
+            "iterations": int(result.iterations),
+            "iterations_planned": int(budget.iterations),
+            "complete": int(result.iterations >= budget.iterations),
+            "wall_s": float(result.wall_s),
+            "seed": int(seed),
+            "device": device,
+            "threads": int(threads),
+            "settings_json": json.dumps(settings, sort_keys=True),
+            "settings_sha256": digest,
+            **{f"full_field_l2_{name}": float(value) for name, value in errors.items()},
+        },
+    )
+    out_path = io.write_atomic(dataset, out_dir / RECONSTRUCTION_FILE)
+    return out_path
+
+
+def main(args) -> int:
+    """Adapter for ``pipeline run train`` (args: scene, out, reference, probes, budget,
+    device, resume)."""
+    scene = load_scene(args.scene)
+    out_root = Path(getattr(args, "out", None) or "results")
+    reference = args.reference or out_root / "reference" / f"{scene.name}.nc"
+    if not Path(reference).is_file():
+        raise BadInput(f"{reference}: reference field not found; run `pipeline run cfd --scene {args.scene}` "
+                       f"or give --reference")
+    probes = getattr(args, "probes", None) or "heights8"
+    out_dir = out_root / scene.name / probes
+    path = run_train(scene, Path(reference), out_dir / "probes.nc", out_dir, budget=args.budget,
+                     device=args.device, resume=bool(getattr(args, "resume", False)),
+                     progress=True, seed=int(getattr(args, "seed", 0) or 0), probes=probes)
+    attrs = io.open_dataset(path).attrs
+    print(f"{path}: {attrs['iterations']} iterations in {attrs['wall_s']:.0f} s; full-field L2 "
+          + ", ".join(f"{name} {attrs[f'full_field_l2_{name}']:.2e}" for name in ("u_z", "eps_s", "theta_s")))
+    return 0

@@ -1,0 +1,197 @@
+"""The steady residuals: jets against nested autograd, exact solutions, and consistency
+of the same residual code on gridded fields (finite-difference jets)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cfd.scene import Effects, load_scene
+from pinn.jets import Jet
+from pinn.network import Fields, GranularPINN
+from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, finite_difference_residuals,
+                            jet_residuals, residual_scales, steady_residuals)
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+BASE = load_scene("pipe")
+
+#: One scene per effect switched off, plus gravity on: the residual must honour each.
+EFFECT_VARIANTS = {
+    "paper": BASE.effects,
+    "gravity": dataclasses.replace(BASE.effects, gravity=(0.0, -9.81)),
+    "gravity_x": dataclasses.replace(BASE.effects, gravity=(3.0, 0.0)),
+    "no_collisional_stress": dataclasses.replace(BASE.effects, collisional_stress=False),
+    "no_bulk_viscosity": dataclasses.replace(BASE.effects, bulk_viscosity=False),
+    "no_conduction": dataclasses.replace(BASE.effects, conduction=False),
+    "no_dissipation": dataclasses.replace(BASE.effects, dissipation=False),
+    "none": Effects(collisional_stress=False, bulk_viscosity=False, conduction=False, dissipation=False),
+}
+
+
+def scene_with(effects: Effects | None = None, restitution: float | None = None):
+    scene = BASE if effects is None else dataclasses.replace(BASE, effects=effects)
+    if restitution is not None:
+        scene = dataclasses.replace(scene, material=dataclasses.replace(scene.material, restitution=restitution))
+    return scene
+
+
+def random_network(seed: int) -> GranularPINN:
+    generator = torch.Generator().manual_seed(seed)
+    model = GranularPINN.for_scene(BASE, generator=generator, hidden_layers=3, hidden_width=20).double()
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.bias.copy_(0.3 * torch.randn(layer.bias.shape, generator=generator, dtype=torch.float64))
+        model.layers[-1].bias[1] += 2.0  # a flow along z, as in the pipe
+        model.layers[-1].bias[3] -= 5.0  # theta ~ 1e-2 m2 s-2
+    return model
+
+
+def random_points(n: int, seed: int) -> torch.Tensor:
+    unit = torch.rand((n, 2), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return unit * torch.tensor([0.12, 0.84], dtype=torch.float64) - torch.tensor([0.06, 0.0], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("variant", sorted(EFFECT_VARIANTS))
+def test_jet_residuals_match_nested_autograd(variant):
+    scene = scene_with(EFFECT_VARIANTS[variant])
+    model = random_network(sorted(EFFECT_VARIANTS).index(variant))
+    points = random_points(50, 3)
+    by_jets = jet_residuals(model, points, scene)
+    by_autograd = autograd_residuals(model, points, scene)
+    for equation in EQUATIONS:
+        expected = by_autograd[equation].detach()
+        error = float((by_jets[equation].detach() - expected).abs().max() / expected.abs().max())
+        assert error < 1e-10, f"{variant} {equation}: relative error {error:.2e}"
+
+
+def test_training_gradients_match_nested_autograd():
+    """The weight gradient of the residual loss is the same through either derivative path."""
+    scene = scene_with()
+    points = random_points(40, 4)
+    scales = residual_scales(scene)
+    gradients = []
+    for residuals_of in (jet_residuals, autograd_residuals):
+        model = random_network(5)
+        residuals = residuals_of(model, points, scene)
+        sum(((residuals[k] / scales[k]) ** 2).mean() for k in EQUATIONS).backward()
+        gradients.append(torch.cat([p.grad.ravel() for p in model.parameters()]))
+    assert float((gradients[0] - gradients[1]).abs().max() / gradients[1].abs().max()) < 1e-10
+
+
+def uniform_network(u_x: float, u_z: float, fraction_preactivation: float, temperature_preactivation: float):
+    model = GranularPINN.for_scene(BASE).double()
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.weight.zero_()
+        model.layers[-1].bias.copy_(torch.tensor([u_x, u_z, fraction_preactivation, temperature_preactivation]))
+    return model
+
+
+@pytest.mark.parametrize("variant", sorted(EFFECT_VARIANTS))
+def test_uniform_flow_at_unit_restitution_is_an_exact_solution(variant):
+    """Uniform eps, u, theta with e = 1 (no dissipation): every residual vanishes; with
+    gravity only the weight is left in the momentum balance."""
+    scene = scene_with(EFFECT_VARIANTS[variant], restitution=1.0)
+    model = uniform_network(0.3, 2.0, -1.0, -6.0)
+    points = random_points(30, 6)
+    eps = float(model(points[:1]).eps_s.detach())
+    rho = scene.material.particle_density
+    g_x, g_z = scene.effects.gravity
+    expected = {"mass": 0.0, "momentum_x": -eps * rho * g_x, "momentum_z": -eps * rho * g_z, "energy": 0.0}
+    for residuals in (jet_residuals(model, points, scene), autograd_residuals(model, points, scene)):
+        for equation in EQUATIONS:
+            values = residuals[equation].detach()
+            assert torch.allclose(values, torch.full_like(values, expected[equation]), rtol=1e-12, atol=1e-300), \
+                f"{variant} {equation}"
+
+
+def test_uniform_flow_with_inelastic_collisions_only_dissipates():
+    scene = scene_with(restitution=0.95)
+    model = uniform_network(0.0, 2.0, -1.0, -6.0)
+    points = random_points(10, 7)
+    balance = steady_residuals(model.forward_jets(points), scene, JET_CALCULUS, terms=True)
+    assert float(balance["energy"]["dissipation"].min()) > 0.0
+    for equation, terms in balance.items():
+        for name, value in terms.items():
+            if (equation, name) != ("energy", "dissipation"):
+                assert float(torch.as_tensor(value).abs().max()) == 0.0, (equation, name)
+
+
+# -- the same residual on gridded fields ------------------------------------------------
+def manufactured_fields(x, z):
+    """A smooth pipe-like field in plain arithmetic, so it runs on numpy grids and on jets."""
+    s = x * (2.0 / 0.12)
+    zeta = z / 0.84
+    return {
+        "u_x": -0.05 * s * (1.0 - s * s) / (1.0 + 3.0 * zeta),
+        "u_z": 2.0 * (1.0 - 0.5 * s * s) * (1.0 + 0.1 * zeta),
+        "eps_s": 0.1 + 0.2 * (1.0 - s * s) * zeta / (0.2 + zeta),
+        "theta_s": 1e-3 * (1.0 + 4.0 * s * s) / (1.0 + 2.0 * zeta),
+    }
+
+
+def exact_residuals(x: np.ndarray, z: np.ndarray, scene) -> dict[str, np.ndarray]:
+    xx, zz = np.meshgrid(x, z)
+    ones = torch.ones(xx.size, dtype=torch.float64)
+    zeros = torch.zeros(xx.size, dtype=torch.float64)
+    x_jet = Jet((torch.as_tensor(xx.ravel()), ones, zeros, zeros, zeros, zeros))
+    z_jet = Jet((torch.as_tensor(zz.ravel()), zeros, ones, zeros, zeros, zeros))
+    fields = manufactured_fields(x_jet, z_jet)
+    residuals = steady_residuals(Fields(**fields), scene, JET_CALCULUS)
+    return {k: v.numpy().reshape(xx.shape) for k, v in residuals.items()}
+
+
+def test_finite_difference_residuals_converge_at_second_order():
+    scene = scene_with()
+    errors = []
+    for refinement in (1, 2):
+        x = np.linspace(-0.05, 0.05, 20 * refinement + 1)
+        z = np.linspace(0.2, 0.6, 20 * refinement + 1)
+        xx, zz = np.meshgrid(x, z)
+        by_differences = finite_difference_residuals(x, z, manufactured_fields(xx, zz), scene)
+        exact = exact_residuals(x, z, scene)
+        interior = (slice(2 * refinement, -2 * refinement, refinement),) * 2  # the same points on both grids
+        errors.append({k: np.abs(by_differences[k] - exact[k])[interior].max() / np.abs(exact[k]).max()
+                       for k in EQUATIONS})
+    for equation in EQUATIONS:
+        order = np.log2(errors[0][equation] / errors[1][equation])
+        assert errors[1][equation] < 1e-2, equation
+        assert order > 1.8, f"{equation}: observed order {order:.2f}"
+
+
+def _references():
+    found = [REPOSITORY / "results" / "reference" / f"{name}.nc" for name in ("pipe_tiny", "pipe_coarse", "pipe")]
+    return [path for path in found if path.is_file()]
+
+
+def developed_region_imbalance(path: Path) -> dict[str, float]:
+    """RMS of each residual over the developed region (z > 0.15 m, two cells off the walls
+    and the outlet), relative to the RMS of its largest term."""
+    from pipeline import io
+
+    reference = io.read_field(path)
+    scene = load_scene(reference.attrs.get("scene", "pipe"))
+    x, z = reference["x"].values, reference["z"].values
+    fields = {name: reference[name].values for name in Fields._fields}
+    balance = finite_difference_residuals(x, z, fields, scene, terms=True)
+    region = (z > 0.15)[:, None] & np.ones_like(x, dtype=bool)[None, :]
+    region[:, :2] = region[:, -2:] = False
+    region[-2:, :] = False
+    imbalance = {}
+    for equation, terms in balance.items():
+        total = sum(terms.values())
+        largest = max(np.sqrt(np.mean(term[region] ** 2)) for term in terms.values())
+        imbalance[equation] = float(np.sqrt(np.mean(total[region] ** 2)) / largest)
+    return imbalance
+
+
+@pytest.mark.skipif(not _references(), reason="no CFD reference in results/reference yet")
+@pytest.mark.parametrize("path", _references()[:1], ids=lambda p: p.stem)
+def test_cfd_reference_satisfies_the_pinn_residual_in_the_developed_region(path):
+    imbalance = developed_region_imbalance(path)
+    for equation, ratio in imbalance.items():
+        assert ratio < 0.2, f"{path.name} {equation}: residual is {ratio:.2f} of its largest term"

@@ -1,0 +1,142 @@
+"""The train stage: model.h5 round trip, reconstruction.nc, resume, up-to-date checks."""
+
+from __future__ import annotations
+
+import copy
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from cfd.errors import BadInput
+from cfd.scene import load_scene
+from pinn.network import GranularPINN
+from pinn.training import Budget, TrainingProblem, make_optimizer, PRESETS, train
+from pipeline import io, train_stage
+
+SCENE = load_scene("pipe_tiny")
+BUDGET = Budget("test", "fast", iterations=16, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
+
+
+def synthetic_reference(path):
+    """A smooth pipe-like field on the pipe_tiny grid, in the SPEC section 6 form."""
+    x, z = SCENE.x_centres, SCENE.z_centres
+    xx, zz = np.meshgrid(x, z)
+    s, zeta = xx / 0.06, zz / 0.84
+    fields = {
+        "u_x": -0.05 * s * (1 - s * s) / (1 + 3 * zeta),
+        "u_z": 2.0 * (1 - 0.5 * s * s) * (1 + 0.1 * zeta),
+        "eps_s": 0.1 + 0.2 * (1 - s * s) * zeta / (0.2 + zeta),
+        "theta_s": 1e-3 * (1 + 4 * s * s) / (1 + 2 * zeta),
+    }
+    dataset = io.field_dataset(x, z, io.add_derived(fields, SCENE.material), title="synthetic reference",
+                               source="tests", history="made by a test", attrs=io.scene_attributes(SCENE))
+    return io.write_atomic(dataset, path)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return synthetic_reference(tmp_path_factory.mktemp("reference") / "pipe_tiny.nc")
+
+
+def small_state():
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(0), hidden_layers=2,
+                                   hidden_width=8).double()
+    rng = np.random.default_rng(0)
+    points = np.stack([rng.uniform(-0.06, 0.06, 50), rng.uniform(0, 0.84, 50)], axis=1)
+    values = np.stack([np.zeros(20), np.full(20, 2.0), np.full(20, 0.2), np.full(20, 1e-3)], axis=1)
+    problem = TrainingProblem.from_arrays(SCENE, points, points[:20], values, dtype=torch.float64)
+    budget = Budget("t", "fast", iterations=6, checkpoint_every=3, monitor_seconds=0.0, log_every=2)
+    result = train(model, problem, budget, progress=False, monitor=lambda m: {"l2_u_z": 0.25})
+    return copy.deepcopy(result.state)
+
+
+def test_checkpoint_round_trip_without_pickle(tmp_path):
+    state = small_state()
+    settings = {"stage": "test", "seed": 0}
+    path = train_stage.write_checkpoint(state, tmp_path / "model.h5", settings, complete=True)
+    loaded, attrs = train_stage.read_checkpoint(path)
+    assert attrs["complete"] and attrs["settings_sha256"] == train_stage.settings_hash(settings)
+    for key, tensor in state["model"].items():
+        assert torch.equal(loaded["model"][key], tensor) and loaded["model"][key].dtype == tensor.dtype
+    assert torch.equal(loaded["generator"], state["generator"])
+    assert loaded["history"] == state["history"]
+    assert {k: loaded[k] for k in ("step", "lr_factor", "seed", "budget")} == \
+        {k: state[k] for k in ("step", "lr_factor", "seed", "budget")}
+    model = GranularPINN.for_scene(SCENE, hidden_layers=2, hidden_width=8).double()
+    model.load_state_dict(loaded["model"])
+    optimizer = make_optimizer(model, PRESETS["fast"])
+    optimizer.load_state_dict(loaded["optimizer"])
+    original, restored = state["optimizer"], optimizer.state_dict()
+    assert restored["param_groups"] == original["param_groups"]
+    for index, entry in original["state"].items():
+        for name, value in entry.items():
+            assert torch.equal(restored["state"][index][name], value)
+    generator = torch.Generator()
+    generator.set_state(loaded["generator"])
+    # nothing in the file is an opaque or object blob that would need unpickling
+    with h5py.File(path, "r") as file:
+        kinds = []
+        file.visititems(lambda name, item: kinds.append(item.dtype.kind) if isinstance(item, h5py.Dataset) else None)
+    assert set(kinds) <= set("fiub")
+
+
+def test_unreadable_checkpoint_is_bad_input(tmp_path):
+    path = tmp_path / "model.h5"
+    path.write_bytes(b"not hdf5")
+    with pytest.raises(BadInput):
+        train_stage.read_checkpoint(path)
+
+
+def test_run_train_writes_the_reconstruction_and_the_history(reference, tmp_path):
+    out = tmp_path / "run"
+    path = train_stage.run_train(SCENE, reference, None, out, budget=BUDGET, progress=False, threads=1)
+    assert path == out / "reconstruction.nc"
+    reconstruction = io.read_field(path)
+    for name in io.VARIABLES:
+        assert name in reconstruction
+    attrs = reconstruction.attrs
+    assert attrs["probes"] == "heights8" and attrs["preset"] == "fast" and attrs["iterations"] == 16
+    assert attrs["seed"] == 0 and attrs["wall_s"] > 0 and attrs["complete"] == 1
+    state, file_attrs = train_stage.read_checkpoint(out / "model.h5")
+    assert file_attrs["complete"]
+    monitor = state["history"]["monitor"]
+    for name in io.SCORED:
+        assert len(monitor[f"l2_{name}"]) == len(monitor["wall_s"]) >= 2
+    assert np.allclose(reconstruction["mu_s"].values, io.add_derived(
+        {k: reconstruction[k].values for k in io.PRIMARY}, SCENE.material)["mu_s"])
+    assert train_stage.is_up_to_date(SCENE, reference, None, out, budget=BUDGET)
+    other = Budget("test", "fast", iterations=17, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
+    assert not train_stage.is_up_to_date(SCENE, reference, None, out, budget=other)
+    assert not train_stage.is_up_to_date(SCENE, reference, None, out, budget=BUDGET, seed=1)
+
+
+def test_stage_resume_equals_uninterrupted(reference, tmp_path):
+    straight = train_stage.run_train(SCENE, reference, None, tmp_path / "a", budget=BUDGET, progress=False, threads=1)
+    train_stage.run_train(SCENE, reference, None, tmp_path / "b", budget=BUDGET, progress=False, stop_after=8, threads=1)
+    state, attrs = train_stage.read_checkpoint(tmp_path / "b" / "model.h5")
+    assert state["step"] == 8 and not attrs["complete"]
+    resumed = train_stage.run_train(SCENE, reference, None, tmp_path / "b", budget=BUDGET, progress=False,
+                                    resume=True, threads=1)
+    a, b = io.read_field(straight), io.read_field(resumed)
+    for name in io.PRIMARY:
+        assert np.array_equal(a[name].values, b[name].values), name
+
+
+def test_probes_file_is_used_when_present(reference, tmp_path):
+    probes = io.open_dataset(reference).isel(z=[3, 60])
+    xx, zz = np.meshgrid(probes["x"].values, probes["z"].values)
+    dataset = io.probe_dataset(xx.ravel(), zz.ravel(), {k: probes[k].values.ravel() for k in io.PRIMARY},
+                               title="probes", source="tests", history="test", attrs={"strategy": "heights2"})
+    probes_path = io.write_atomic(dataset, tmp_path / "probes.nc")
+    path = train_stage.run_train(SCENE, reference, probes_path, tmp_path / "run",
+                                 budget=Budget("test", "fast", iterations=2, monitor_seconds=1e9), progress=False, threads=1)
+    attrs = io.open_dataset(path).attrs
+    assert attrs["probe_count"] == 40 and attrs["probes"] == "heights2"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_cuda_without_a_gpu_says_so(reference, tmp_path):
+    with pytest.raises(BadInput, match="no CUDA device"):
+        train_stage.run_train(SCENE, reference, None, tmp_path, budget=BUDGET, device="cuda", progress=False, threads=1)

@@ -1,0 +1,147 @@
+"""Losses, the dynamic weight, presets, and the loop: resume, non-finite recovery."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cfd.scene import load_scene
+from pinn import training
+from pinn.network import GranularPINN
+from pinn.training import (BUDGETS, PRESETS, Budget, DynamicWeight, TrainingProblem, data_losses,
+                           total_loss, train)
+
+SCENE = load_scene("pipe")
+
+
+def small_problem(seed: int = 0, collocation: int = 300, probes: int = 40) -> TrainingProblem:
+    rng = np.random.default_rng(seed)
+
+    def uniform(n):
+        return np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(0.0, 0.84, n)], axis=1)
+
+    points = uniform(probes)
+    values = np.stack([np.zeros(probes), 2.0 * (1.0 - (points[:, 0] / 0.06) ** 2), np.full(probes, 0.1 + 0.3 * (1 - (points[:, 0] / 0.06) ** 2)),
+                       np.full(probes, 1e-3)], axis=1)
+    return TrainingProblem.from_arrays(SCENE, uniform(collocation), points, values, dtype=torch.float64)
+
+
+def small_model(seed: int = 0) -> GranularPINN:
+    return GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(seed),
+                                  hidden_layers=2, hidden_width=16).double()
+
+
+TEST_BUDGET = Budget("test", "fast", iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=5)
+
+
+def test_dynamic_weight_follows_the_papers_schedule():
+    weight = DynamicWeight()
+    assert weight.data_weight(0, 1000) == pytest.approx(0.3 + 0.4 / (1 + math.exp(-5)))
+    assert weight.data_weight(500, 1000) == pytest.approx(0.5)
+    assert weight.data_weight(1000, 1000) == pytest.approx(0.3 + 0.4 / (1 + math.exp(5)))
+    values = [weight.data_weight(k, 100) for k in range(101)]
+    assert all(a > b for a, b in zip(values, values[1:]))
+
+
+def test_presets_and_budgets():
+    assert PRESETS["paper"].learning_rate == 1e-4 and PRESETS["paper"].schedule == "constant"
+    assert PRESETS["paper"].batch_size is None
+    fast = PRESETS["fast"]
+    assert fast.learning_rate_at(fast.warmup, 10 ** 7) == pytest.approx(fast.learning_rate, rel=1e-3)
+    assert fast.learning_rate_at(0, 1000) < fast.learning_rate / 10  # warm-up
+    assert fast.learning_rate_at(1000, 1000) == pytest.approx(fast.final_learning_rate)
+    assert {"quick", "default", "paper"} <= set(BUDGETS)
+    assert BUDGETS["paper"].preset == "paper"
+    for budget in BUDGETS.values():
+        assert budget.preset in PRESETS
+
+
+def test_data_loss_vanishes_on_the_models_own_values_and_weights_temperature():
+    model = small_model()
+    problem = small_problem()
+    with torch.no_grad():
+        fields = model(problem.probe_points)
+    exact = TrainingProblem(SCENE, problem.collocation, problem.probe_points,
+                            torch.stack(list(fields), dim=1))
+    assert float(data_losses(model, exact)["loss_data"].detach()) == 0.0
+    # one temperature off by d: lambda_Th (d / u0^2)^2 / P with lambda_Th = u0^2 / Th'
+    shifted = exact.probe_values.clone()
+    d = 1e-4
+    shifted[0, 3] += d
+    parts = data_losses(model, TrainingProblem(SCENE, exact.collocation, exact.probe_points, shifted))
+    u0 = SCENE.inlet.u_z
+    expected = (u0 ** 2 / float(shifted[0, 3])) * (d / u0 ** 2) ** 2 / shifted.shape[0]
+    assert float(parts["loss_data_theta_s"].detach()) == pytest.approx(expected, rel=1e-9)
+
+
+def test_total_loss_combines_terms_with_the_dynamic_weight():
+    model, problem = small_model(), small_problem()
+    terms = total_loss(model, problem, problem.collocation, 0.7)
+    physics = sum(terms[k] for k in training.PHYSICS_TERMS)
+    assert float(terms["loss"].detach()) == pytest.approx(float((0.3 * physics + 0.7 * terms["loss_data"]).detach()))
+
+
+def test_training_reduces_the_loss_and_hands_out_checkpoints():
+    model, problem = small_model(), small_problem()
+    states = []
+    result = train(model, problem, TEST_BUDGET, seed=1, checkpoint=lambda s: states.append(copy.deepcopy(s)),
+                   progress=False)
+    assert result.iterations == 30
+    assert [s["step"] for s in states] == [10, 20, 30]
+    log = result.state["history"]["log"]
+    assert log["step"] == [5, 10, 15, 20, 25, 30]
+    assert log["loss"][-1] < log["loss"][0]
+    assert log["w_data"][0] > log["w_data"][-1]
+
+
+def test_resume_equals_uninterrupted():
+    problem = small_problem()
+    straight = small_model()
+    train(straight, problem, TEST_BUDGET, seed=3, progress=False)
+
+    interrupted = small_model()
+    saved = []
+    train(interrupted, problem, TEST_BUDGET, seed=3, progress=False, stop_after=15,
+          checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    assert saved[-1]["step"] == 15
+    resumed = small_model(seed=99)  # different initial weights: everything must come from the state
+    result = train(resumed, problem, TEST_BUDGET, seed=3, state=saved[-1], progress=False)
+    assert result.iterations == 30
+    for a, b in zip(straight.parameters(), resumed.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_non_finite_loss_restores_the_last_good_state_and_lowers_the_rate(monkeypatch):
+    calls = {"n": 0}
+    original = training.total_loss
+
+    def flaky(model, problem, points, w_data, *args):
+        terms = original(model, problem, points, w_data, *args)
+        calls["n"] += 1
+        if calls["n"] == 17:
+            terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(training, "total_loss", flaky)
+    model, problem = small_model(), small_problem()
+    result = train(model, problem, TEST_BUDGET, seed=0, progress=False, snapshot_every=10)
+    events = result.state["history"]["events"]
+    assert events["step"] == [16] and events["restored_to"] == [10]
+    assert events["learning_rate_factor"] == [0.5]
+    assert result.iterations == 30
+    assert all(bool(torch.isfinite(p).all()) for p in model.parameters())
+    assert result.state["lr_factor"] == 0.5
+
+
+def test_monitor_is_recorded_against_wall_time():
+    budget = Budget("test", "fast", iterations=12, checkpoint_every=100, monitor_seconds=0.0, log_every=4)
+    model, problem = small_model(), small_problem()
+    result = train(model, problem, budget, progress=False, monitor=lambda m: {"l2_u_z": 0.5})
+    monitor = result.state["history"]["monitor"]
+    assert monitor["step"][0] == 0 and monitor["step"][-1] == 12
+    assert len(monitor["l2_u_z"]) == len(monitor["wall_s"]) == len(monitor["step"])
+    assert monitor["wall_s"] == sorted(monitor["wall_s"])
