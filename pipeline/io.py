@@ -652,7 +652,14 @@ def read_any_field(path: str | Path, material: Material, name_map: dict[str, str
     """Read a field file in the contract form or in any form :func:`normalise_field`
     accepts; the result is a validated SPEC section 6 Dataset with derived fields."""
     origin = str(path)
-    normalised, notes = normalise_field(open_dataset(path), origin, material, name_map)
+    dataset = open_dataset(path)
+    try:
+        normalised, notes = normalise_field(dataset, origin, material, name_map)
+    except BadInput:
+        raise
+    except (ValueError, TypeError, KeyError, IndexError) as error:
+        # e.g. a text variable where a number belongs: still the file's fault, one line
+        raise BadInput(f"{origin}: cannot be read as a field ({type(error).__name__}: {error})") from None
     validate_field(normalised, origin, material.eps_max)
     return normalised, notes
 

@@ -417,7 +417,7 @@ def check_main(args: argparse.Namespace) -> int:
     try:
         io.validate_field(raw, str(args.file), scene.material.eps_max)
         form = "already in the contract form (SPEC section 6)"
-    except BadInput:
+    except Exception:  # whatever is wrong, the normalisation below names it
         form = "can be brought to the contract form (SPEC section 6)"
     normalised, notes = io.read_any_field(args.file, scene.material, name_map)
     x, z = normalised[io.X].values, normalised[io.Z].values

@@ -101,7 +101,19 @@ def _curvilinear(reference):
                                  z=(("j", "i"), grid_z, {"units": "m"}))
 
 
+def _no_coordinates(reference):
+    return _contract(reference).drop_vars(["x", "z"])
+
+
+def _text_variable(reference):
+    dataset = _contract(reference)
+    dataset["u_x"] = (("z", "x"), np.full(dataset.u_x.shape, "fast", dtype=object), {"units": "m s-1"})
+    return dataset
+
+
 BAD_FILES = {
+    "no coordinates": (_no_coordinates, "coordinate for dimension 'z' is missing"),
+    "text variable": (_text_variable, "cannot be read as a field"),
     "missing variable": (_missing, "variable 'theta_s' is missing"),
     "NaN": (_with_value("eps_s", (3, 4), np.nan), "'eps_s' (eps_s) has 1 NaN or inf values"),
     "inf": (_with_value("u_z", (5, 5), np.inf), "'u_z' (u_z) has 1 NaN or inf values"),
@@ -224,3 +236,10 @@ def test_console_script_prints_no_traceback(tmp_path):
     assert completed.returncode == 2
     assert completed.stderr.count("\n") == 1 and "Traceback" not in completed.stderr
     assert completed.stderr.startswith(f"pipeline: error: {bad}: not a readable NetCDF file")
+
+
+def test_check_a_contract_file(tmp_path, reference, capsys):
+    io.write_atomic(reference, tmp_path / "ours.nc")
+    assert main(["check", str(tmp_path / "ours.nc")]) == 0
+    out = capsys.readouterr().out
+    assert "ok, already in the contract form" in out and "20 x 140 cell centres" in out
