@@ -37,6 +37,8 @@ from pipeline import io
 
 #: Key written into every output this module makes, and read back to decide skipping.
 KEY = "inputs_sha256"
+#: Bumped when pipeline/figures.py changes what it draws, so old figures are redrawn.
+FIGURES_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -105,11 +107,15 @@ def case_from_args(args: argparse.Namespace) -> Case:
     scene = load_scene(getattr(args, "scene", "pipe"))
     reference = getattr(args, "reference", None)
     name_map = io.parse_name_map(getattr(args, "var", None))
+    results = Path(getattr(args, "out", "results"))
     if reference is not None:
         reference = Path(reference)
         if not reference.is_file():
             raise BadInput(f"{reference}: file not found (--reference)")
-    return Case(scene, Path(getattr(args, "out", "results")), getattr(args, "probes", "heights8"),
+        own = results / "reference" / f"{scene.name}.nc"
+        if own.is_file() and own.resolve() == reference.resolve() and not name_map:
+            reference = None  # the scene's own reference: the ordinary case, not an external one
+    return Case(scene, results, getattr(args, "probes", "heights8"),
                 reference, tuple(sorted(name_map.items())))
 
 
@@ -300,7 +306,8 @@ def stage_score(case: Case) -> bool:
 def figures_key(case: Case) -> str:
     files = (case.reference_path, case.probes_path, case.reconstruction_path, case.scores_path)
     model = io.file_sha256(case.model_path) if case.model_path.is_file() else None
-    return io.settings_sha256(stage="figures", files=[io.file_sha256(p) for p in files], model=model)
+    return io.settings_sha256(stage="figures", files=[io.file_sha256(p) for p in files], model=model,
+                              version=FIGURES_VERSION)
 
 
 def stage_figures(case: Case) -> bool:

@@ -252,3 +252,12 @@ def test_run_all_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
     capsys.readouterr()
     assert main(["run", "all", *out]) == 0
     assert "nothing to do" in capsys.readouterr().out
+
+
+def test_the_scenes_own_reference_given_as_reference_is_the_ordinary_case(tmp_path, fakes, fast_figures, capsys):
+    out = [*TINY, "--out", str(tmp_path / "results")]
+    assert main(["run", "all", *out]) == 0
+    capsys.readouterr()
+    own = tmp_path / "results" / "reference" / "pipe_tiny.nc"
+    assert main(["run", "all", *out, "--reference", str(own)]) == 0
+    assert "nothing to do" in capsys.readouterr().out
