@@ -107,7 +107,9 @@ PRESETS = {
 @dataclass(frozen=True)
 class Budget:
     """A preset run for ``iterations`` steps; ``checkpoint_every`` steps between
-    checkpoints, ``monitor_seconds`` of wall time between accuracy records."""
+    checkpoints, ``monitor_seconds`` of wall time between accuracy records; ``compile``:
+    the loss through ``torch.compile`` (about 2x faster per step on this CPU, for a
+    one-off 30-60 s)."""
 
     name: str
     preset: str
@@ -115,6 +117,7 @@ class Budget:
     checkpoint_every: int = 500
     monitor_seconds: float = 30.0
     log_every: int = 25
+    compile: bool = False
 
     def settings(self) -> dict:
         """Everything that determines the result, for provenance and up-to-date checks."""
@@ -122,9 +125,11 @@ class Budget:
 
 
 BUDGETS = {
-    "quick": Budget("quick", "fast", iterations=2000, checkpoint_every=500, monitor_seconds=15.0),
-    "default": Budget("default", "fast", iterations=12000, checkpoint_every=1000, monitor_seconds=30.0),
-    "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0),
+    "quick": Budget("quick", "fast", iterations=2000, checkpoint_every=500, monitor_seconds=15.0, compile=True),
+    "default": Budget("default", "fast", iterations=12000, checkpoint_every=1000, monitor_seconds=30.0,
+                      compile=True),
+    "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
+                    compile=True),
 }
 
 
@@ -180,14 +185,55 @@ def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torc
     return parts
 
 
+def loss_terms(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
+               residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
+    """The physics terms at ``points`` and the data terms at the probes (no weights)."""
+    terms = physics_losses(model, points, problem.scene, residuals_of)
+    terms.update(data_losses(model, problem))
+    return terms
+
+
+def weighted_total(terms: dict[str, torch.Tensor], w_data: float) -> dict[str, torch.Tensor]:
+    """Adds ``loss`` = (1 - w_data) sum(L_phys) + w_data L_data to ``terms``."""
+    physics = terms["loss_mass"] + terms["loss_momentum_x"] + terms["loss_momentum_z"] + terms["loss_energy"]
+    return {**terms, "loss": (1.0 - w_data) * physics + w_data * terms["loss_data"]}
+
+
 def total_loss(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
                w_data: float, residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
     """Every loss term and ``loss`` = w_phy sum(L_phys) + w_data L_data."""
-    terms = physics_losses(model, points, problem.scene, residuals_of)
-    terms.update(data_losses(model, problem))
-    physics = terms["loss_mass"] + terms["loss_momentum_x"] + terms["loss_momentum_z"] + terms["loss_energy"]
-    terms["loss"] = (1.0 - w_data) * physics + w_data * terms["loss_data"]
-    return terms
+    return weighted_total(loss_terms(model, problem, points, residuals_of), w_data)
+
+
+def compiled_loss_terms(model: GranularPINN, problem: TrainingProblem, enabled: bool = True):
+    """``points -> loss_terms(model, problem, points)``, through ``torch.compile`` when
+    ``enabled``. The weight w_data stays outside, so its change every step does not
+    recompile. If compilation fails (no C++ compiler, an unsupported platform), the
+    function says so on stderr once and runs eagerly."""
+    def eager(points):
+        return loss_terms(model, problem, points)
+
+    if not enabled:
+        return eager
+    compiled = torch.compile(eager, dynamic=False)
+    chosen = {"function": None}
+
+    def call(points):
+        if chosen["function"] is not None:
+            return chosen["function"](points)
+        try:
+            result = compiled(points)
+            chosen["function"] = compiled
+        except Exception as error:  # torch._dynamo / inductor raise many types
+            import sys
+
+            print(f"pinn: torch.compile failed ({type(error).__name__}: {str(error).splitlines()[0][:200]}); "
+                  f"training eagerly", file=sys.stderr)
+            chosen["function"] = eager
+            result = eager(points)
+        return result
+
+    return call
 
 
 @torch.no_grad()
@@ -265,6 +311,7 @@ def train(
     n_collocation = problem.collocation.shape[0]
     batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
 
+    compute_terms = compiled_loss_terms(model, problem, budget.compile)
     step, lr_factor, wall_offset = 0, 1.0, 0.0
     history = new_history()
     if state is not None:
@@ -335,7 +382,7 @@ def train(
                 index = torch.randint(n_collocation, (batch,), generator=generator)
                 points = problem.collocation[index.to(problem.collocation.device)]
             optimizer.zero_grad(set_to_none=True)
-            terms = total_loss(model, problem, points, w_data)
+            terms = weighted_total(compute_terms(points), w_data)
             loss = terms["loss"]
             finite = bool(torch.isfinite(loss))
             if finite:

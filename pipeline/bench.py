@@ -5,13 +5,17 @@ A step is what :func:`pinn.training.train` does once: the forward pass, the four
 residuals at ``--points`` collocation points, the data loss at 640 probes, the
 backward pass and an Adam update. The two implementations train two copies of one
 network on the same points; blocks of steps alternate between them so that a change in
-the machine's load hits both alike. The figure is the median over blocks. One JSON line
-goes to stdout.
+the machine's load hits both alike. The figure is the median over blocks. A third copy
+runs the jet step through ``torch.compile`` (what the training budgets use); its one-off
+compile time is reported apart (``GRANULAR_PINN_BENCH_COMPILE=0`` skips it). One JSON
+line goes to stdout: ``speedup`` is autograd over eager jets, ``speedup_compiled``
+autograd over compiled jets.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 
@@ -21,7 +25,7 @@ import torch
 from cfd.scene import load_scene
 from pinn.network import GranularPINN
 from pinn.residuals import autograd_residuals, jet_residuals
-from pinn.training import TrainingProblem, total_loss
+from pinn.training import TrainingProblem, compiled_loss_terms, total_loss, weighted_total
 
 BLOCKS = 6
 STEPS_PER_BLOCK = 3
@@ -53,9 +57,22 @@ def _stepper(model: GranularPINN, problem: TrainingProblem, residuals_of):
     return step
 
 
+def _compiled_stepper(model: GranularPINN, problem: TrainingProblem):
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    terms_of = compiled_loss_terms(model, problem, enabled=True)
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        weighted_total(terms_of(problem.collocation), 0.5)["loss"].backward()
+        optimizer.step()
+
+    return step
+
+
 def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe", seed: int = 0,
-            blocks: int = BLOCKS, steps_per_block: int = STEPS_PER_BLOCK) -> dict:
-    """Interleaved per-step timings (ms) of the jet and the nested-autograd steps."""
+            blocks: int = BLOCKS, steps_per_block: int = STEPS_PER_BLOCK, compiled: bool = True) -> dict:
+    """Interleaved per-step timings (ms) of the jet steps (eager and, with ``compiled``,
+    through torch.compile) and the nested-autograd steps."""
     torch_dtype = getattr(torch, dtype)
     scene = load_scene(scene_name)
     problem = _problem(scene, points, torch_dtype, seed)
@@ -64,6 +81,14 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
     autograd_model.load_state_dict(jet_model.state_dict())
     steppers = {"jet": _stepper(jet_model, problem, jet_residuals),
                 "autograd": _stepper(autograd_model, problem, autograd_residuals)}
+    compile_s = None
+    if compiled:
+        compiled_model = GranularPINN.for_scene(scene).to(torch_dtype)
+        compiled_model.load_state_dict(jet_model.state_dict())
+        steppers["jet_compiled"] = _compiled_stepper(compiled_model, problem)
+        started = time.perf_counter()
+        steppers["jet_compiled"]()  # compiles forward and backward
+        compile_s = time.perf_counter() - started
     for step in steppers.values():  # warm-up: allocator, first-call overheads
         step()
     times: dict[str, list[float]] = {name: [] for name in steppers}
@@ -75,6 +100,12 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
             times[name].append((time.perf_counter() - started) / steps_per_block * 1e3)
     jet_ms = statistics.median(times["jet"])
     autograd_ms = statistics.median(times["autograd"])
+    extra = {}
+    if compiled:
+        compiled_ms = statistics.median(times["jet_compiled"])
+        extra = {"jet_compiled_ms": round(compiled_ms, 2), "speedup_compiled": round(autograd_ms / compiled_ms, 2),
+                 "compile_s": round(compile_s, 1),
+                 "jet_compiled_ms_blocks": [round(t, 1) for t in times["jet_compiled"]]}
     return {
         "bench": "pinn training step",
         "points": points,
@@ -87,6 +118,7 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
         "steps_per_block": steps_per_block,
         "jet_ms_blocks": [round(t, 1) for t in times["jet"]],
         "autograd_ms_blocks": [round(t, 1) for t in times["autograd"]],
+        **extra,
         "torch": torch.__version__,
     }
 
@@ -96,5 +128,6 @@ def pinn_main(args) -> int:
     from pipeline.train_stage import pick_threads
 
     torch.set_num_threads(pick_threads(getattr(args, "threads", None)))
-    print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype))))
+    compiled = os.environ.get("GRANULAR_PINN_BENCH_COMPILE", "1") != "0"
+    print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype), compiled=compiled)))
     return 0

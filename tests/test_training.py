@@ -117,16 +117,16 @@ def test_resume_equals_uninterrupted():
 
 def test_non_finite_loss_restores_the_last_good_state_and_lowers_the_rate(monkeypatch):
     calls = {"n": 0}
-    original = training.total_loss
+    original = training.weighted_total
 
-    def flaky(model, problem, points, w_data, *args):
-        terms = original(model, problem, points, w_data, *args)
+    def flaky(terms, w_data):
+        terms = original(terms, w_data)
         calls["n"] += 1
         if calls["n"] == 17:
             terms["loss"] = terms["loss"] * float("nan")
         return terms
 
-    monkeypatch.setattr(training, "total_loss", flaky)
+    monkeypatch.setattr(training, "weighted_total", flaky)
     model, problem = small_model(), small_problem()
     result = train(model, problem, TEST_BUDGET, seed=0, progress=False, snapshot_every=10)
     events = result.state["history"]["events"]
