@@ -96,8 +96,10 @@ def run_table(case, probes: str) -> list[str]:
                    f"noise {probe_attrs.get('noise', 'n/a')}"),
         ("budget", f"`{budget}` on {device}"),
         ("training", f"{_seconds(scores.get('wall_s'))}, {scores.get('iterations', 'n/a')} iterations"),
-        ("stage wall times", ", ".join(f"{name} {_seconds(entry.get('wall_s'))}"
-                                       for name, entry in stages.items()) or "n/a"),
+        ("stage wall times", (", ".join(f"{name} {_seconds(entry.get('wall_s'))}"
+                                        for name, entry in stages.items())
+                              + f"; total {_seconds(sum(e.get('wall_s') or 0.0 for e in stages.values()))}")
+         if stages else "n/a"),
         ("machine", recon.get("machine", log.get("machine", "n/a"))),
     ]
     lines = ["| | |", "|---|---|"] + [f"| {key} | {value} |" for key, value in rows]
