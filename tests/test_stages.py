@@ -261,3 +261,35 @@ def test_the_scenes_own_reference_given_as_reference_is_the_ordinary_case(tmp_pa
     own = tmp_path / "results" / "reference" / "pipe_tiny.nc"
     assert main(["run", "all", *out, "--reference", str(own)]) == 0
     assert "nothing to do" in capsys.readouterr().out
+
+
+REPO_REFERENCE = stages.Path(__file__).resolve().parent.parent / "results" / "reference" / "pipe_tiny.nc"
+
+
+@pytest.mark.skipif(not REPO_REFERENCE.is_file(), reason="no CFD reference for pipe_tiny in results/reference")
+def test_the_real_pipe_tiny_reference_through_real_training(tmp_path, monkeypatch, capsys):
+    """The CFD engineer's pipe_tiny field, given as --reference, through the real
+    training stage for a few iterations, score, figures and report."""
+    from pinn import training
+
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
+    out = ["--scene", "pipe_tiny", "--out", str(tmp_path / "results"), "--budget", "test"]
+    assert main(["run", "all", *out, "--reference", str(REPO_REFERENCE)]) == 0
+    scores = json.loads((tmp_path / "results" / "pipe_tiny" / "heights8" / "scores.json").read_text())
+    assert scores["iterations"] == 10
+    assert all(np.isfinite(v) for v in scores["full_field"].values() if v is not None)
+
+
+@pytest.mark.slow
+def test_run_all_real_cfd_and_training_on_pipe_tiny(tmp_path, capsys):
+    """Every real stage from scratch on the 20 x 140 scene, quick budget (slow: the
+    CFD run alone takes minutes)."""
+    pytest.importorskip("pipeline.cfd_stage")
+    out = ["--scene", "pipe_tiny", "--out", str(tmp_path / "results"), "--budget", "quick"]
+    assert main(["run", "all", *out]) == 0
+    assert (tmp_path / "results" / "pipe_tiny" / "report.md").is_file()
+    capsys.readouterr()
+    started = time.perf_counter()
+    assert main(["run", "all", *out]) == 0
+    assert "nothing to do" in capsys.readouterr().out and time.perf_counter() - started < 5.0
