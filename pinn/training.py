@@ -109,7 +109,8 @@ class Budget:
     """A preset run for ``iterations`` steps; ``checkpoint_every`` steps between
     checkpoints, ``monitor_seconds`` of wall time between accuracy records; ``compile``:
     the loss through ``torch.compile`` (about 2x faster per step on this CPU, for a
-    one-off 30-60 s)."""
+    one-off 30-60 s); ``max_wall_s``: a guard that stops the run early (recorded as an
+    event) when the machine is slower than the iteration count was sized for."""
 
     name: str
     preset: str
@@ -118,6 +119,7 @@ class Budget:
     monitor_seconds: float = 30.0
     log_every: int = 25
     compile: bool = False
+    max_wall_s: float | None = None
 
     def settings(self) -> dict:
         """Everything that determines the result, for provenance and up-to-date checks."""
@@ -438,6 +440,14 @@ def train(
                 last_monitor = time.perf_counter()
             if checkpoint is not None and step % budget.checkpoint_every == 0 and step < end:
                 checkpoint(full_state())
+            if budget.max_wall_s is not None and wall() > budget.max_wall_s and step < end:
+                history["events"]["step"].append(step)
+                history["events"]["restored_to"].append(step)
+                history["events"]["learning_rate_factor"].append(lr_factor)
+                history["events"]["reason"].append(f"wall-time limit {budget.max_wall_s:g} s reached")
+                if bar is not None:
+                    bar.write(f"wall-time limit {budget.max_wall_s:g} s reached at step {step} of {total}")
+                break
     finally:
         if bar is not None:
             bar.close()

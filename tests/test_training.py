@@ -145,3 +145,11 @@ def test_monitor_is_recorded_against_wall_time():
     assert monitor["step"][0] == 0 and monitor["step"][-1] == 12
     assert len(monitor["l2_u_z"]) == len(monitor["wall_s"]) == len(monitor["step"])
     assert monitor["wall_s"] == sorted(monitor["wall_s"])
+
+
+def test_wall_time_guard_stops_early_and_says_so():
+    budget = Budget("test", "fast", iterations=50, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=0.0)
+    model, problem = small_model(), small_problem()
+    result = train(model, problem, budget, progress=False)
+    assert result.iterations == 1
+    assert "wall-time limit" in result.state["history"]["events"]["reason"][0]
