@@ -631,8 +631,15 @@ def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
         source=f"external file {Path(origin).name}"
                + (f" ({dataset.attrs['source']})" if "source" in dataset.attrs else ""),
         history=f"brought to the granular-pinn contract from {origin} by pipeline.io.normalise_field",
-        attrs={"external_origin": str(origin), "external_mapping": "; ".join(notes)},
+        attrs={
+            "external_origin": str(origin),
+            "external_mapping": "; ".join(notes),
+            "averaging_window": str(dataset.attrs.get("averaging_window", "not recorded by the external file")),
+            "sample_count": str(dataset.attrs.get("sample_count", "not recorded by the external file")),
+        },
     )
+    if "history" in dataset.attrs:  # CF: history accumulates, newest last
+        normalised.attrs["history"] = f"{dataset.attrs['history']}\n{normalised.attrs['history']}"
     return normalised, notes
 
 
