@@ -323,9 +323,10 @@ def _parse_units(text: str) -> tuple[float, tuple[int, int, int]] | None:
 ALIASES = {
     "u_x": ("u_x", "ux", "u_s_x", "us_x", "U_S1", "U_s", "Ux.particles", "U.particles_x",
             "U_particles_x", "U.particles_0", "Ux_s", "U_solid_x", "U.solid_x", "Us_x"),
-    "u_z": ("u_z", "uz", "u_s_z", "us_z", "W_S1", "V_S1", "Uz.particles", "U.particles_z",
-            "U_particles_z", "Uy.particles", "U.particles_y", "U_particles_y", "Uz_s", "Uy_s",
-            "U_solid_z", "U.solid_z", "U_solid_y", "U.solid_y", "Us_z", "Us_y"),
+    "u_z": ("u_z", "uz", "u_s_z", "us_z", "W_S1", "Uz.particles", "U.particles_z", "U_particles_z",
+            "Uz_s", "U_solid_z", "U.solid_z", "Us_z",
+            "V_S1", "Uy.particles", "U.particles_y", "U_particles_y", "Uy_s", "U_solid_y",
+            "U.solid_y", "Us_y"),
     "eps_s": ("eps_s", "epsilon_s", "EP_S", "EP_S1", "ROP_S_fraction", "alpha.particles",
               "alpha_particles", "alpha.solid", "alpha.solids", "alpha_s", "alpha.sand",
               "solid_fraction", "solids_volume_fraction", "volume_fraction"),
@@ -345,6 +346,10 @@ X_ALIASES = ("x", "X", "xc", "x_c", "x_centre", "x_center", "cell_x", "Cx", "ccx
 Z_ALIASES = ("z", "Z", "zc", "z_c", "z_centre", "z_center", "cell_z", "y", "Y", "yc", "y_c",
              "cell_y", "Cy", "ccy", "axial", "height")
 _Y_NAMES = {"y", "yc", "y_c", "cell_y", "cy", "ccy"}
+#: The axial velocity's names when the axial coordinate is y (planar x-y files: MFIX's
+#: V_S1, OpenFOAM's y component), tried before the z-named ones in that case.
+U_Z_WHEN_AXIAL_IS_Y = ("u_z", "uz", "u_s_z", "us_z", "V_S1", "Uy.particles", "U.particles_y",
+                       "U_particles_y", "Uy_s", "U_solid_y", "U.solid_y", "Us_y")
 
 #: A user's --var SOURCE may be ``NAME``, ``1-NAME`` (a complement, e.g. eps_s=1-EP_G) or
 #: ``NAME[i]`` (component i of a vector variable).
@@ -576,6 +581,11 @@ def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
         notes.append(f"{axis:<8}<- {name} [{unit_note}], {values.size} points")
     z_dim, x_dim = axes[Z][0], axes[X][0]
     axial_is_y = axes[Z][1].lower() in _Y_NAMES or str(z_dim).lower() in _Y_NAMES
+    if axial_is_y and "u_z" not in name_map:
+        # an x-y file may also carry an out-of-plane W_S1 (zeros): take the y component
+        held = _find(dataset, U_Z_WHEN_AXIAL_IS_Y)
+        if held is not None:
+            sources["u_z"] = _Source(held)
 
     fields: dict[str, np.ndarray] = {}
     for quantity, source in sources.items():

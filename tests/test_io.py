@@ -151,3 +151,16 @@ def test_truncated_file_is_bad_input(tmp_path, reference):
     (tmp_path / "cut.nc").write_bytes(data[: len(data) // 3])
     with pytest.raises(BadInput, match="cut.nc: not a readable NetCDF file"):
         io.open_dataset(tmp_path / "cut.nc")
+
+
+def test_an_x_y_file_takes_v_s1_even_beside_an_out_of_plane_w_s1(tmp_path, reference):
+    mfix, truth = mfix_style(reference)
+    mfix["W_S1"] = xr.zeros_like(mfix["V_S1"])
+    io.write_atomic(mfix, tmp_path / "mfix3.nc")
+    field, notes = io.read_any_field(tmp_path / "mfix3.nc", MATERIAL)
+    np.testing.assert_allclose(field.u_z.values, truth.u_z.values, rtol=1e-12)
+    assert any(note.startswith("u_z     <- V_S1") for note in notes)
+    xz = mfix.rename({"y": "z"})  # the same file with the axial coordinate called z: W_S1 is axial
+    io.write_atomic(xz, tmp_path / "mfix_xz.nc")
+    field, notes = io.read_any_field(tmp_path / "mfix_xz.nc", MATERIAL)
+    assert any(note.startswith("u_z     <- W_S1") for note in notes)
