@@ -16,7 +16,7 @@ from pipeline import io
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 1
+REPORT_VERSION = 2
 
 #: The paper's full-field L2 relative errors (SPEC section 5).
 PAPER_FULL_FIELD = {
@@ -91,7 +91,13 @@ def run_table(case, probes: str) -> list[str]:
     rows = [
         ("scene", f"`{scene.name}` ({scene.grid.nx} x {scene.grid.nz} cells; effects: "
                   f"{', '.join(scene.effects.names()) or 'none'}; sha256 {scene.content_hash[:12]})"),
-        ("reference", f"`{case.reference_path}` ({reference.get('source', 'n/a')})"),
+        ("reference", f"`{case.reference_path}` ({reference.get('source', 'n/a')})"
+                      + (f"; CFD wall time {_seconds(reference['wall_time_s'])} for "
+                         f"{float(reference.get('simulated_time_s', float('nan'))):.2f} s simulated, "
+                         f"{reference.get('averaging_samples', 'n/a')} samples averaged over "
+                         f"[{reference.get('averaging_window_start_s', '?')}, "
+                         f"{reference.get('averaging_window_end_s', '?')}] s"
+                         if "wall_time_s" in reference else "")),
         ("probes", f"`{probes}`, {sampled}, seed {probe_attrs.get('seed', 'n/a')}, "
                    f"noise {probe_attrs.get('noise', 'n/a')}"),
         ("budget", f"`{budget}` on {device}"),

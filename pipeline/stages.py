@@ -452,6 +452,10 @@ def main(args: argparse.Namespace) -> int:
     if args.stage == "cfd":
         if case.external_reference is not None:
             raise BadInput("pipeline run cfd: --reference replaces the CFD stage; use it with sample, train or all")
+        path = case.reference_path
+        if not args.resume and path.is_file() and cfd_is_up_to_date(case.scene, path):
+            say(f"cfd       up to date   {path}; nothing to do")
+            return 0
         run_cfd(case.scene, case.results, resume=args.resume, progress=_progress())
         return 0
     if args.stage == "sample":

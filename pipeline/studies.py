@@ -139,7 +139,7 @@ def cost(args: argparse.Namespace) -> int:
         run_strategies(args, case, ["heights8"])
     strategies = stages.scored_strategies(case)
     reference = io.open_dataset(case.reference_path).attrs
-    cfd_wall = reference.get("wall_s", reference.get("cfd_wall_s"))
+    cfd_wall = reference.get("wall_time_s", reference.get("wall_s"))
     out = _studies_dir(case)
     stem = f"cost_{case.name}"
     markdown = [f"# Cost study: `{case.name}`", "",
