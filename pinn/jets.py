@@ -25,8 +25,8 @@ lower the order by one: the x-derivative of an order-2 jet is an order-1 jet of
 ``f_x``, and the derivative of an order-1 jet is a plain tensor, so equations that
 differentiate a flux (``d(mu u_x,x)/dx``) read as written.
 
-A linear layer stacks the components and acts on all of them with one matmul; the
-bias enters the value only. Everything here is ordinary torch, so reverse-mode
+A linear layer multiplies every component by the weight matrix; the bias enters the
+value only. Everything here is ordinary torch, so reverse-mode
 autograd (for the training gradient with respect to the network weights) and
 ``torch.compile`` both pass through it.
 
@@ -284,10 +284,9 @@ def linear(x, weight: torch.Tensor, bias: torch.Tensor | None):
     """``x W^T + b``. On a jet every component is multiplied by W; b enters the value only."""
     if not isinstance(x, Jet):
         return F.linear(x, weight, bias)
-    product = torch.matmul(torch.stack(x.parts), weight.t()).unbind(0)
-    if bias is None:
-        return Jet(product)
-    return Jet((product[0] + bias,) + product[1:])
+    transposed = weight.t()
+    value = F.linear(x.parts[0], weight, bias)
+    return Jet((value,) + tuple(torch.matmul(part, transposed) for part in x.parts[1:]))
 
 
 def value(x) -> torch.Tensor:
