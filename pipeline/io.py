@@ -634,6 +634,7 @@ def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
         if order.get(X):
             fields[quantity] = fields[quantity][:, ::-1]
         fields[quantity] = np.ascontiguousarray(fields[quantity])
+    coordinates[X] = _centred_across(coordinates[X], notes)
     check_admissible(fields, origin, material.eps_max)
     normalised = field_dataset(
         coordinates[X], coordinates[Z], add_derived(fields, material),
@@ -651,6 +652,20 @@ def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
     if "history" in dataset.attrs:  # CF: history accumulates, newest last
         normalised.attrs["history"] = f"{dataset.attrs['history']}\n{normalised.attrs['history']}"
     return normalised, notes
+
+
+def _centred_across(x: np.ndarray, notes: list[str]) -> np.ndarray:
+    """x measured from one wall (cell faces spanning [0, W]) to the contract's x
+    measured from the centreline (faces at -W/2 and W/2, SPEC section 2); any other
+    span is kept as it is."""
+    low = x[0] - 0.5 * (x[1] - x[0])
+    high = x[-1] + 0.5 * (x[-1] - x[-2])
+    width = high - low
+    if abs(low) <= 1e-6 * width:
+        notes.append(f"x          measured from the wall at x = 0: shifted by {-0.5 * width:.6g} m "
+                     f"to the centreline")
+        return x - 0.5 * width
+    return x
 
 
 def check_admissible(fields: dict[str, np.ndarray], origin: str, eps_max: float) -> None:

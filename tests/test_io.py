@@ -164,3 +164,15 @@ def test_an_x_y_file_takes_v_s1_even_beside_an_out_of_plane_w_s1(tmp_path, refer
     io.write_atomic(xz, tmp_path / "mfix_xz.nc")
     field, notes = io.read_any_field(tmp_path / "mfix_xz.nc", MATERIAL)
     assert any(note.startswith("u_z     <- W_S1") for note in notes)
+
+
+def test_x_measured_from_the_wall_is_moved_to_the_centreline(tmp_path, reference):
+    from_wall = reference[list(io.PRIMARY)].assign_coords(x=("x", reference.x.values + 0.06, {"units": "m"}))
+    io.write_atomic(from_wall, tmp_path / "wall.nc")
+    field, notes = io.read_any_field(tmp_path / "wall.nc", MATERIAL)
+    np.testing.assert_allclose(field.x.values, reference.x.values, atol=1e-15)
+    assert any("shifted by -0.06 m" in note for note in notes)
+    off_centre = reference[list(io.PRIMARY)].assign_coords(x=("x", reference.x.values + 0.01, {"units": "m"}))
+    io.write_atomic(off_centre, tmp_path / "off.nc")
+    field, _ = io.read_any_field(tmp_path / "off.nc", MATERIAL)
+    np.testing.assert_allclose(field.x.values, reference.x.values + 0.01)
