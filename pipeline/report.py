@@ -115,7 +115,7 @@ def run_table(case, probes: str) -> list[str]:
 def score_tables(probes: str, scores: dict) -> list[str]:
     """The full-field and per-height L2 tables, beside the paper's figures."""
     paper_full = PAPER_FULL_FIELD.get(probes, {})
-    lines = [f"Full field (paper: {probes if paper_full else 'no figures for this case'}):", "",
+    lines = [f"Full-field L2 relative error (paper: {'its ' + probes + ' case' if paper_full else 'no figures for this case'}):", "",
              "| quantity | this run | paper |", "|---|---|---|"]
     for name in io.SCORED:
         lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} | "
