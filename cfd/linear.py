@@ -1,0 +1,206 @@
+"""One linearised transport equation per unknown, and two ways to assemble and solve it.
+
+Every equation the solver sweeps has the finite-volume form (per unit cell volume)
+
+    a_P phi + div_h(F phi)_upwind - div_h(G grad phi) = b
+
+on the structured grid of :mod:`cfd.faces`: ``diagonal`` a_P and ``source`` b are cell
+arrays; ``flux_x``/``flux_z`` the convective face fluxes F (zero on exterior faces,
+whose inflow and outflow the solver adds to a_P and b itself); ``gamma_x``/``gamma_z``
+the diffusion coefficients G on every face; ``dirichlet`` the exterior faces that fix
+phi, where the diffusive flux is G (phi_b - phi_P) / (h/2). Exterior faces not listed
+carry no diffusive flux.
+
+:class:`FipyBackend` builds this once as FiPy terms (``ImplicitSourceTerm`` +
+``UpwindConvectionTerm`` == ``DiffusionTerm`` + source, coefficients as FiPy variables
+whose values are reset each sweep) and solves with FiPy. :class:`DirectBackend`
+assembles the same five-point matrix with numpy in a few milliseconds and factorises it
+with SuperLU; the tests check that both give the same solution to round-off. The
+direct backend exists because FiPy's Python-level assembly costs about twice the
+linear solve on these grids (issue 2, item 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sparse
+import scipy.sparse.linalg as sparse_linalg
+
+from cfd import faces as fc
+
+
+#: Relative residual to which a solve preconditioned by reused LU factors is taken;
+#: far below the sweep tolerance, so reuse changes results only at round-off level.
+REUSE_TOLERANCE = 1e-12
+#: Preconditioned iterations allowed before the factors count as stale.
+REUSE_ITERATIONS = 8
+
+
+@dataclass(frozen=True)
+class Dirichlet:
+    """Fixed values on exterior faces: ``inlet`` (z = 0) and/or ``walls`` (x = +-W/2);
+    None leaves that boundary without diffusive flux."""
+
+    inlet: float | None = None
+    walls: float | None = None
+
+
+@dataclass
+class Equation:
+    """The coefficients of one linear solve (see the module docstring), SI per volume."""
+
+    diagonal: np.ndarray
+    source: np.ndarray
+    flux_x: np.ndarray
+    flux_z: np.ndarray
+    gamma_x: np.ndarray | None = None
+    gamma_z: np.ndarray | None = None
+
+
+class DirectBackend:
+    """Five-point assembly in numpy, SuperLU factorisation (scipy)."""
+
+    name = "direct"
+
+    def __init__(self, nx: int, nz: int, dx: float, dz: float, dirichlet: dict[str, Dirichlet]):
+        self.nx, self.nz, self.dx, self.dz = nx, nz, dx, dz
+        self.dirichlet = dirichlet
+        ids = np.arange(nx * nz).reshape(nz, nx)
+        self._ids = ids
+        # neighbour pairs: x-direction (L, R) interior faces, z-direction (S, N)
+        self._xl, self._xr = ids[:, :-1].ravel(), ids[:, 1:].ravel()
+        self._zs, self._zn = ids[:-1].ravel(), ids[1:].ravel()
+        self._rows = np.concatenate([ids.ravel(), self._xl, self._xr, self._zs, self._zn])
+        self._cols = np.concatenate([ids.ravel(), self._xr, self._xl, self._zn, self._zs])
+        self._factors: dict[str, object] = {}
+        self.reused = self.factorised = 0
+
+    def solve(self, name: str, equation: Equation, guess: np.ndarray) -> np.ndarray:
+        """Solve to a relative residual of REUSE_TOLERANCE: BiCGSTAB preconditioned by
+        the last LU factors of this equation while that converges within
+        REUSE_ITERATIONS (the matrices change little from sweep to sweep and step to
+        step), else a fresh SuperLU factorisation and a direct solve."""
+        matrix, rhs = self.assemble(name, equation)
+        factors = self._factors.get(name)
+        if factors is not None:
+            preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve)
+            solution, info = sparse_linalg.bicgstab(matrix, rhs, x0=guess.ravel(), rtol=REUSE_TOLERANCE,
+                                                    atol=0.0, maxiter=REUSE_ITERATIONS, M=preconditioner)
+            if info == 0 and np.all(np.isfinite(solution)):
+                self.reused += 1
+                return solution.reshape(self.nz, self.nx)
+        factors = sparse_linalg.splu(matrix, permc_spec="COLAMD")
+        self._factors[name] = factors
+        self.factorised += 1
+        return factors.solve(rhs).reshape(self.nz, self.nx)
+
+    def forget(self) -> None:
+        """Drop the cached factors (the next solve of each equation factorises)."""
+        self._factors.clear()
+
+    def assemble(self, name: str, equation: Equation) -> tuple[sparse.csc_matrix, np.ndarray]:
+        nx, nz, dx, dz = self.nx, self.nz, self.dx, self.dz
+        diagonal = equation.diagonal.astype(np.float64).copy()
+        rhs = equation.source.astype(np.float64).copy()
+        # upwind convection on interior faces: F > 0 carries phi_L into R
+        fx = equation.flux_x[:, 1:-1] / dx
+        fz = equation.flux_z[1:-1] / dz
+        out_x, in_x = np.maximum(fx, 0.0), np.minimum(fx, 0.0)
+        out_z, in_z = np.maximum(fz, 0.0), np.minimum(fz, 0.0)
+        diagonal[:, :-1] += out_x
+        diagonal[:, 1:] -= in_x
+        diagonal[:-1] += out_z
+        diagonal[1:] -= in_z
+        lr = in_x.copy()      # row L, column R
+        rl = -out_x.copy()    # row R, column L
+        sn = in_z.copy()      # row S, column N
+        ns = -out_z.copy()    # row N, column S
+        if equation.gamma_x is not None:
+            gx = equation.gamma_x[:, 1:-1] / dx ** 2
+            gz = equation.gamma_z[1:-1] / dz ** 2
+            diagonal[:, :-1] += gx
+            diagonal[:, 1:] += gx
+            diagonal[:-1] += gz
+            diagonal[1:] += gz
+            lr -= gx
+            rl -= gx
+            sn -= gz
+            ns -= gz
+            fixed = self.dirichlet.get(name, Dirichlet())
+            if fixed.walls is not None:
+                for column, face in ((0, 0), (nx - 1, nx)):
+                    conductance = 2.0 * equation.gamma_x[:, face] / dx ** 2
+                    diagonal[:, column] += conductance
+                    rhs[:, column] += conductance * fixed.walls
+            if fixed.inlet is not None:
+                conductance = 2.0 * equation.gamma_z[0] / dz ** 2
+                diagonal[0] += conductance
+                rhs[0] += conductance * fixed.inlet
+        data = np.concatenate([diagonal.ravel(), lr.ravel(), rl.ravel(), sn.ravel(), ns.ravel()])
+        size = nx * nz
+        matrix = sparse.csc_matrix((data, (self._rows, self._cols)), shape=(size, size))
+        return matrix, rhs.ravel()
+
+
+class FipyBackend:
+    """The same equations as FiPy terms, built once; each solve resets coefficient values."""
+
+    name = "fipy"
+
+    def __init__(self, mesh, nx: int, nz: int, dirichlet: dict[str, Dirichlet], names, conduction: dict[str, bool]):
+        from fipy import (CellVariable, DiffusionTerm, FaceVariable, ImplicitSourceTerm,
+                          UpwindConvectionTerm)
+        from fipy.solvers.scipy import LinearLUSolver
+
+        self.nx, self.nz = nx, nz
+        self._solver = LinearLUSolver
+        walls = mesh.facesLeft | mesh.facesRight
+        self.var, self.coeff, self.equation = {}, {}, {}
+        for name in names:
+            var = CellVariable(mesh=mesh, name=name, value=0.0)
+            fixed = dirichlet.get(name, Dirichlet())
+            if fixed.inlet is not None:
+                var.constrain(fixed.inlet, mesh.facesBottom)
+            if fixed.walls is not None:
+                var.constrain(fixed.walls, walls)
+            coeff = {
+                "diagonal": CellVariable(mesh=mesh, value=0.0),
+                "source": CellVariable(mesh=mesh, value=0.0),
+                "flux": FaceVariable(mesh=mesh, rank=1, value=0.0),
+                "gamma": FaceVariable(mesh=mesh, value=0.0),
+            }
+            lhs = (ImplicitSourceTerm(coeff=coeff["diagonal"], var=var)
+                   + UpwindConvectionTerm(coeff=coeff["flux"], var=var))
+            rhs = coeff["source"]
+            if conduction.get(name, True):
+                rhs = DiffusionTerm(coeff=coeff["gamma"], var=var) + rhs
+            self.var[name], self.coeff[name], self.equation[name] = var, coeff, (lhs == rhs)
+
+    def solve(self, name: str, equation: Equation, guess: np.ndarray) -> np.ndarray:
+        coeff = self.coeff[name]
+        coeff["diagonal"].setValue(equation.diagonal.ravel())
+        coeff["source"].setValue(equation.source.ravel())
+        coeff["flux"].setValue(fc.face_vector(_interior_z(equation.flux_z), _interior_x(equation.flux_x)))
+        if equation.gamma_x is not None:
+            coeff["gamma"].setValue(fc.to_fipy_faces(equation.gamma_z, equation.gamma_x))
+        var = self.var[name]
+        var.setValue(guess.ravel())
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # FiPy forms a Peclet number convection/diffusion on every face; on the
+            # exterior faces both are zero (0/0), which it then ignores.
+            self.equation[name].solve(var=var, solver=self._solver())
+        return np.array(var.value).reshape(self.nz, self.nx)
+
+
+def _interior_x(x_faces: np.ndarray) -> np.ndarray:
+    out = x_faces.copy()
+    out[:, 0] = out[:, -1] = 0.0
+    return out
+
+
+def _interior_z(z_faces: np.ndarray) -> np.ndarray:
+    out = z_faces.copy()
+    out[0] = out[-1] = 0.0
+    return out

@@ -1,0 +1,640 @@
+"""Transient FiPy solver of the solids-only KTGF model (SPEC sections 1-2).
+
+Equations (SPEC section 1, paper eqs. 1-4 with the corrected signs), SI units,
+unknowns eps_s (1), u = (u_x, u_z) (m s-1), Theta_s (m2 s-2):
+
+    d(eps rho)/dt + div(eps rho u) = 0
+    d(eps rho u)/dt + div(eps rho u u) = -grad p_s + div(tau_s) [+ eps rho g]
+    3/2 [d(eps rho Th)/dt + div(eps rho u Th)] = (-p_s I + tau_s):grad u
+                                                 + div(k_s grad Th) - gamma_s
+
+with tau_s = mu_s (grad u + grad u^T) + (lambda_s - 2/3 mu_s)(div u) I and every
+closure taken from :mod:`cfd.closures`. Only the terms the scene's
+:class:`cfd.scene.Effects` switch on are assembled; :func:`assembled_terms` lists them.
+
+Discretisation. Finite volumes on a FiPy ``Grid2D`` (cell-centred, collocated),
+first-order upwind convection, implicit (backward Euler) in time. Each equation is
+built once as a FiPy term sum whose coefficients are plain FiPy variables; a sweep only
+resets their values (from numpy, through the shared closures) and solves. Per step
+the sweeps are a segregated, SIMPLE-like solids-fraction correction:
+
+1. momentum x and z, implicit in u (transient, upwind convection in the
+   mass-consistent form ``div(F u) - u div F``, the viscous normal stress), with the
+   solids-pressure gradient and the cross-stress terms from the latest iterate;
+2. the mass equation solved implicitly for eps_s with the velocity that a change of
+   eps_s would bring through the pressure gradient (u' = -(V/a_P) dp/deps grad eps'):
+   this adds ``-div(D grad(eps - eps*))``, D = rho eps (V/a_P) dp_s/deps, which
+   vanishes at convergence but makes the stiff solids pressure act implicitly on
+   eps_s (the MFIX solids-fraction correction). Face velocities use Rhie-Chow
+   interpolation, so the collocated grid does not decouple;
+3. the granular energy, implicit in Theta (transient, convection, conduction, the
+   dissipation and the compressive part of the pressure work as implicit sinks), so
+   that Theta stays positive by construction.
+
+The step is accepted when the sweep-to-sweep change of every unknown falls below
+``scene.solver.tolerance``; the step size grows while that happens in few sweeps and
+is halved, and the step retried, when it does not or when a guard trips.
+
+Boundaries (SPEC section 2): the inlet (z = 0) fixes eps_s, u and Theta; the walls
+(x = +-W/2) are no-slip (or free-slip) and adiabatic; the outlet (z = H) is a free
+outflow: every unknown has zero normal gradient there and the convective flux leaves
+with the cell value. FiPy's convection terms see zero coefficients on every exterior
+face; the inflow and the outflow are added here explicitly, so that nothing depends on
+how FiPy treats unconstrained exterior faces (it gives them no flux at all).
+
+The solver writes no files: it is handed a ``checkpoint`` callable (given the
+:class:`SolverState` every ``scene.solver.checkpoint_seconds`` of wall time) and a
+``progress`` callable (given a dict per step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from cfd import closures
+from cfd import faces as fc
+from cfd.errors import SolverFailure
+from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend
+from cfd.scene import Scene
+
+#: Bumped whenever a change alters the numbers a run produces.
+SOLVER_VERSION = "1"
+
+PRIMARY = ("eps_s", "u_x", "u_z", "theta_s")
+
+#: Lower bound of Theta_s (m2 s-2) kept by :func:`floor_granular_temperature`.
+THETA_FLOOR = 1.0e-14
+#: Upper bound of eps_s / eps_max kept by :func:`clip_solid_fraction`.
+EPS_RATIO_CEILING = 0.995
+#: A velocity this many times the inlet speed (plus 1 m/s) trips :func:`guard_velocity`.
+VELOCITY_TRIP_FACTOR = 20.0
+#: Steps that converge within this many sweeps let dt grow by DT_GROWTH.
+EASY_SWEEPS = 3
+DT_GROWTH = 1.25
+DT_CUT = 0.5
+#: Sweeps always done per step, so that a step's convergence is measured, not assumed.
+MIN_SWEEPS = 2
+#: From this sweep on, two growing changes in a row abort the step.
+DIVERGENCE_SWEEPS = 3
+#: After a rejected step, dt stays below this fraction of the rejected dt until
+#: CEILING_RELEASE_STEPS steps have converged at the ceiling; then the ceiling grows.
+CEILING_FRACTION = 0.8
+CEILING_RELEASE_STEPS = 20
+CEILING_GROWTH = 1.1
+
+
+class StepTrip(Exception):
+    """A guard refused the current sweep; the step is cut and retried."""
+
+    def __init__(self, variable: str, reason: str):
+        super().__init__(f"{variable}: {reason}")
+        self.variable, self.reason = variable, reason
+
+
+@dataclass
+class SolverState:
+    """Everything needed to continue a run exactly (what a checkpoint holds).
+
+    Arrays have shape (nz, nx). ``sums``/``squares`` hold the dt-weighted sums of each
+    unknown (and its square) over the averaging window, ``weight`` their total dt.
+    """
+
+    t: float
+    dt: float
+    step: int
+    fields: dict[str, np.ndarray]
+    weight: float = 0.0
+    samples: int = 0
+    sums: dict[str, np.ndarray] = field(default_factory=dict)
+    squares: dict[str, np.ndarray] = field(default_factory=dict)
+    outflow_sum: float = 0.0
+    counters: dict[str, float] = field(default_factory=dict)
+
+    def copy(self) -> "SolverState":
+        return dataclasses.replace(
+            self,
+            fields={k: v.copy() for k, v in self.fields.items()},
+            sums={k: v.copy() for k, v in self.sums.items()},
+            squares={k: v.copy() for k, v in self.squares.items()},
+            counters=dict(self.counters),
+        )
+
+
+COUNTER_NAMES = (
+    "steps_rejected", "sweeps_total", "dt_min_used", "dt_max_used", "wall_s",
+    "clip_eps_low", "clip_eps_high", "clip_theta_low",
+)
+
+
+@dataclass(frozen=True)
+class SolverResult:
+    """The time average over the window, its temporal standard deviation, the last
+    instantaneous state and the run's statistics."""
+
+    mean: dict[str, np.ndarray]
+    std: dict[str, np.ndarray]
+    samples: int
+    state: SolverState
+    terms: tuple[str, ...]
+    mass_in: float
+    mass_out_final: float
+    mass_out_mean: float
+
+
+def initial_state(scene: Scene) -> SolverState:
+    """The channel filled with the inlet state (plug flow) at t = 0."""
+    shape = (scene.grid.nz, scene.grid.nx)
+    inlet = scene.inlet
+    fields = {
+        "eps_s": np.full(shape, inlet.eps_s),
+        "u_x": np.full(shape, inlet.u_x),
+        "u_z": np.full(shape, inlet.u_z),
+        "theta_s": np.full(shape, inlet.theta_s),
+    }
+    counters = {name: 0.0 for name in COUNTER_NAMES}
+    counters["dt_min_used"] = np.inf
+    counters["dt_ceiling"] = np.inf
+    counters["ceiling_steps"] = 0
+    return SolverState(t=0.0, dt=scene.solver.dt_initial, step=0, fields=fields, counters=counters)
+
+
+def assembled_terms(scene: Scene) -> tuple[str, ...]:
+    """The terms the solver assembles for this scene's effects, in a fixed order."""
+    effects = scene.effects
+    terms = ["mass: transient", "mass: convection",
+             "momentum: transient", "momentum: convection", "momentum: kinetic pressure"]
+    if effects.collisional_stress:
+        terms.append("momentum: collisional pressure")
+    terms.append("momentum: shear stress")
+    if effects.bulk_viscosity:
+        terms.append("momentum: bulk viscosity")
+    if effects.has_gravity:
+        terms.append("momentum: gravity")
+    terms += ["energy: transient", "energy: convection", "energy: pressure work", "energy: viscous heating"]
+    if effects.conduction:
+        terms.append("energy: conduction")
+    if effects.dissipation:
+        terms.append("energy: dissipation")
+    return tuple(terms)
+
+
+# --------------------------------------------------------------------------- guards
+
+def guard_finite(name: str, values: np.ndarray) -> None:
+    """Trip when a solve returned NaN or inf."""
+    if not np.all(np.isfinite(values)):
+        raise StepTrip(name, f"{np.count_nonzero(~np.isfinite(values))} non-finite values after the solve")
+
+
+def clip_solid_fraction(eps_s: np.ndarray, eps_max: float, counters: dict) -> np.ndarray:
+    """Keep 0 <= eps_s <= EPS_RATIO_CEILING eps_max; every clipped cell is counted."""
+    low = eps_s < 0.0
+    ceiling = EPS_RATIO_CEILING * eps_max
+    high = eps_s > ceiling
+    counters["clip_eps_low"] += int(np.count_nonzero(low))
+    counters["clip_eps_high"] += int(np.count_nonzero(high))
+    return np.clip(eps_s, 0.0, ceiling)
+
+
+def floor_granular_temperature(theta_s: np.ndarray, counters: dict) -> np.ndarray:
+    """Keep Theta_s >= THETA_FLOOR; every clipped cell is counted."""
+    low = theta_s < THETA_FLOOR
+    counters["clip_theta_low"] += int(np.count_nonzero(low))
+    return np.maximum(theta_s, THETA_FLOOR)
+
+
+def guard_velocity(name: str, velocity: np.ndarray, inlet_speed: float) -> None:
+    """Trip when a velocity component runs away (a diverging step, not a flow)."""
+    limit = VELOCITY_TRIP_FACTOR * inlet_speed + 1.0
+    peak = float(np.max(np.abs(velocity)))
+    if peak > limit:
+        raise StepTrip(name, f"|{name}| reached {peak:.3g} m/s, above the guard {limit:.3g} m/s")
+
+
+def guard_packing(eps_s: np.ndarray, eps_max: float) -> None:
+    """Trip when the solve put cells at or past packing (the step was too long)."""
+    peak = float(np.max(eps_s))
+    if peak >= eps_max:
+        raise StepTrip("eps_s", f"reached {peak:.4f}, at or above eps_max = {eps_max}")
+
+
+def linearise_energy_sources(heating: np.ndarray, dissipated: np.ndarray, theta: np.ndarray,
+                              base_diagonal: np.ndarray):
+    """Newton linearisation of the net sink S = gamma_s - tau:grad u about Theta*.
+
+    At fixed eps and u, gamma ~ Theta^1.5 and the heating ~ mu_s ~ Theta^0.5, so
+    S' = (1.5 gamma* - 0.5 H*) / Theta*. The implicit coefficient is S', but never
+    below -0.5 ``base_diagonal`` (the transient, convective and pressure-work part of
+    the diagonal), and the source is H* - gamma* + S' Theta* >= 0.5 (H* + gamma*).
+    So the diagonal stays dominant and the source non-negative: Theta stays positive,
+    and the sweeps converge near quadratically instead of halving the error each
+    sweep (the Picard rate of Theta = a Theta^0.5).
+    Returns (implicit coefficient, explicit source), W m-3 per (m2 s-2) and W m-3.
+    """
+    slope = (1.5 * dissipated - 0.5 * heating) / theta
+    slope = np.maximum(slope, -0.5 * base_diagonal)
+    source = heating - dissipated + slope * theta
+    return slope, np.maximum(source, 0.0)
+
+
+def stable_initial_step(scene: Scene) -> float:
+    """The convective limit dt <= min(dx, dz) / |u_in| on the first step (a cold start
+    with a far longer step has no converged sweep to grow from)."""
+    speed = max(abs(scene.inlet.u_z), abs(scene.inlet.u_x), 1e-12)
+    return min(scene.solver.dt_initial, min(scene.dx, scene.dz) / speed)
+
+
+# --------------------------------------------------------------------------- solver
+
+class KTGFSolver:
+    """The equations of one scene, built once; :meth:`advance` takes one step.
+
+    ``backend``: "direct" (numpy assembly of the five-point matrices, SuperLU) or
+    "fipy" (the same equations as FiPy terms, solved by FiPy); the two agree to
+    round-off (tests/test_solver_backends.py).
+    """
+
+    def __init__(self, scene: Scene, backend: str = "direct"):
+        from fipy import Grid2D
+
+        self.scene = scene
+        self.terms = assembled_terms(scene)
+        nx, nz = scene.grid.nx, scene.grid.nz
+        self.nx, self.nz, self.dx, self.dz = nx, nz, scene.dx, scene.dz
+        self.rho = scene.material.particle_density
+        self.mesh = Grid2D(dx=self.dx, dy=self.dz, nx=nx, ny=nz) + ((-0.5 * scene.geometry.width,), (0.0,))
+        inlet = scene.inlet
+        no_slip = scene.walls.velocity == "no-slip"
+        dirichlet = {
+            "u_x": Dirichlet(inlet=inlet.u_x, walls=0.0),
+            "u_z": Dirichlet(inlet=inlet.u_z, walls=0.0 if no_slip else None),
+            "eps_s": Dirichlet(),
+            "theta_s": Dirichlet(inlet=inlet.theta_s),
+        }
+        if backend == "direct":
+            self.backend = DirectBackend(nx, nz, self.dx, self.dz, dirichlet)
+        elif backend == "fipy":
+            self.backend = FipyBackend(self.mesh, nx, nz, dirichlet, PRIMARY,
+                                       conduction={"theta_s": scene.effects.conduction})
+        else:
+            raise ValueError(f"unknown backend {backend!r} (direct or fipy)")
+        speed = max(abs(inlet.u_z), abs(inlet.u_x))
+        # velocities are measured against the inlet speed (u_x is zero at the start)
+        self._scale_floor = {"eps_s": 1e-30, "u_x": speed, "u_z": speed, "theta_s": 1e-30}
+        self.last_outlet_flux = float("nan")
+
+    def _solve(self, name: str, equation: Equation, guess: np.ndarray) -> np.ndarray:
+        values = self.backend.solve(name, equation, guess)
+        guard_finite(name, values)
+        return values
+
+    def pressure(self, eps_s, theta_s):
+        return closures.solids_pressure(eps_s, theta_s, self.scene.material, self.scene.effects)
+
+    def pressure_slope(self, eps_s, theta_s):
+        """dp_s/deps_s at fixed Theta, a central difference of the shared closure."""
+        material = self.scene.material
+        delta = 1e-7
+        upper = EPS_RATIO_CEILING * material.eps_max
+        high = np.minimum(eps_s + delta, upper)
+        low = np.maximum(eps_s - delta, 0.0)
+        return (self.pressure(high, theta_s) - self.pressure(low, theta_s)) / (high - low)
+
+    def velocity_faces(self, u_x, u_z, p, inverse_diagonal):
+        """Normal face velocities with Rhie-Chow interpolation on interior faces:
+        u_f = mean(u) - d_f (dp/dn|_f - mean(grad p)), d = V/a_P (m3 s kg-1)."""
+        scene, dx, dz = self.scene, self.dx, self.dz
+        grad_px, grad_pz = fc.gradient(fc.x_face_average(p), fc.z_face_average(p), dx, dz)
+        d_x = fc.x_face_average(inverse_diagonal)
+        d_z = fc.z_face_average(inverse_diagonal)
+        ux_f = fc.x_face_average(u_x, wall_value=0.0)
+        ux_f[:, 1:-1] -= d_x[:, 1:-1] * (fc.x_face_difference(p, dx)[:, 1:-1]
+                                         - fc.x_face_average(grad_px)[:, 1:-1])
+        uz_f = fc.z_face_average(u_z, inlet_value=scene.inlet.u_z)
+        uz_f[1:-1] -= d_z[1:-1] * (fc.z_face_difference(p, dz)[1:-1] - fc.z_face_average(grad_pz)[1:-1])
+        ux_f[:, 0] = ux_f[:, -1] = 0.0
+        return ux_f, uz_f
+
+    def mass_fluxes(self, eps, ux_f, uz_f):
+        """rho eps u on every face (upwind eps): zero on the walls, the inlet flux at
+        z = 0 and the outflow with the cell value at z = H."""
+        rho, inlet = self.rho, self.scene.inlet
+        flux_x = rho * ux_f * fc.x_upwind(eps, ux_f)
+        flux_z = rho * uz_f * fc.z_upwind(eps, uz_f, inlet.eps_s)
+        flux_x[:, 0] = flux_x[:, -1] = 0.0
+        flux_z[0] = rho * inlet.eps_s * inlet.u_z
+        return flux_x, flux_z
+
+    # ------------------------------------------------------------------ one step
+
+    def advance(self, old: dict[str, np.ndarray], dt: float, counters: dict) -> tuple[dict, int, float]:
+        """One implicit step of length ``dt`` from ``old``; returns the new fields, the
+        sweeps used and the last sweep's change. Raises :class:`StepTrip` when a guard
+        trips or the sweeps do not converge."""
+        scene, material, effects = self.scene, self.scene.material, self.scene.effects
+        rho, dx, dz = self.rho, self.dx, self.dz
+        inlet = scene.inlet
+        tolerance, max_sweeps = scene.solver.tolerance, scene.solver.max_sweeps
+        eps_n, theta_n = old["eps_s"], old["theta_s"]
+        ux_n, uz_n = old["u_x"], old["u_z"]
+        new = {k: v.copy() for k, v in old.items()}
+        inlet_flux = rho * inlet.eps_s * inlet.u_z  # kg m-2 s-1 through each inlet face
+        inlet_speed = max(abs(inlet.u_z), abs(inlet.u_x))
+        no_slip = scene.walls.velocity == "no-slip"
+        wall_uz = 0.0 if no_slip else None
+        gravity_x, gravity_z = effects.gravity
+        # inflow per volume through the inlet faces (exterior: not in the face fluxes)
+        inflow_rate = np.zeros_like(eps_n)
+        inflow_rate[0] = inlet_flux / dz
+        zeros_x = np.zeros((self.nz, self.nx + 1))
+        zeros_z = np.zeros((self.nz + 1, self.nx))
+        change = last_change = np.inf
+        rising = 0
+
+        for sweep in range(1, max_sweeps + 1):
+            eps, ux, uz, theta = new["eps_s"], new["u_x"], new["u_z"], new["theta_s"]
+            previous = {k: v.copy() for k, v in new.items()}
+            mu = closures.shear_viscosity(eps, theta, material)
+            lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
+            p = self.pressure(eps, theta)
+
+            # ---- momentum, implicit in u, mass-consistent: div(F u) - u div F
+            inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
+            interior_x, interior_z = _interior_x(flux_x), _interior_z(flux_z)
+            # the outlet face is left out of div F: it then adds nothing to
+            # div(F u) - u div F, which is the zero-gradient outflow
+            div_interior = fc.divergence(interior_x, interior_z, dx, dz)
+            momentum_diagonal = rho * eps_n / dt - div_interior + inflow_rate
+            normal = 4.0 / 3.0 * mu + lam
+            mu_xf, mu_zf = fc.x_face_average(mu), fc.z_face_average(mu)
+            normal_xf, normal_zf = fc.x_face_average(normal), fc.z_face_average(normal)
+            grad_px, grad_pz = fc.gradient(fc.x_face_average(p), fc.z_face_average(p), dx, dz)
+            dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
+            duz_dx, duz_dz = self._velocity_gradient(uz, inlet.u_z, wall=wall_uz)
+            cross = lam - 2.0 / 3.0 * mu
+            # cross stresses: d/dx(cross duz/dz) + d/dz(mu duz/dx) in x, mirrored in z
+            tx_x = fc.x_face_average(cross) * fc.x_face_average(duz_dz, wall_value=wall_uz)
+            tx_z = mu_zf * _z_face_cross(duz_dx)
+            tz_z = fc.z_face_average(cross) * _z_face_cross(dux_dx)
+            tz_x = mu_xf * fc.x_face_average(dux_dz, wall_value=0.0)
+            source_x = (-grad_px + fc.divergence(tx_x, zeros_z, dx, dz) + fc.divergence(zeros_x, tx_z, dx, dz)
+                        + rho * eps_n * ux_n / dt + inflow_rate * inlet.u_x)
+            source_z = (-grad_pz + fc.divergence(tz_x, zeros_z, dx, dz) + fc.divergence(zeros_x, tz_z, dx, dz)
+                        + rho * eps_n * uz_n / dt + inflow_rate * inlet.u_z)
+            if effects.has_gravity:
+                source_x = source_x + rho * eps * gravity_x
+                source_z = source_z + rho * eps * gravity_z
+            ux = self._solve("u_x", Equation(momentum_diagonal, source_x, interior_x, interior_z,
+                                             normal_xf, mu_zf), ux)
+            uz = self._solve("u_z", Equation(momentum_diagonal, source_z, interior_x, interior_z,
+                                             mu_xf, normal_zf), uz)
+            guard_velocity("u_x", ux, inlet_speed)
+            guard_velocity("u_z", uz, inlet_speed)
+
+            # ---- mass, implicit in eps, the pressure acting through the correction
+            inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            slope = self.pressure_slope(eps, theta)
+            # Theta follows a compression (3/2 rho eps dTh = (p/eps) deps), so the
+            # pressure a change of eps brings is the adiabatic one, not the isothermal
+            p_now = self.pressure(eps, theta)
+            slope = slope + (p_now / theta) * 2.0 * p_now / (3.0 * rho * np.maximum(eps, 1e-6) ** 2)
+            d_x = rho * fc.x_face_average(inverse_diagonal) * fc.x_face_average(eps * slope)
+            d_z = rho * fc.z_face_average(inverse_diagonal) * fc.z_face_average(eps * slope)
+            d_x[:, 0] = d_x[:, -1] = 0.0
+            d_z[0] = d_z[-1] = 0.0
+            mass_diagonal = np.full_like(eps, rho / dt)
+            mass_diagonal[-1] += rho * uz_f[-1] / dz
+            explicit_correction = fc.divergence(d_x * fc.x_face_difference(eps, dx),
+                                                d_z * fc.z_face_difference(eps, dz), dx, dz)
+            mass_source = rho * eps_n / dt - explicit_correction
+            mass_source[0] += inlet_flux / dz
+            eps_new = self._solve("eps_s", Equation(mass_diagonal, mass_source, rho * _interior_x(ux_f),
+                                                    rho * _interior_z(uz_f), d_x, d_z), eps)
+            guard_packing(eps_new, material.eps_max)
+            eps_new = clip_solid_fraction(eps_new, material.eps_max, counters)
+            # the velocity follows the pressure change that the eps correction implies
+            shift = slope * (eps_new - eps)
+            shift_x, shift_z = fc.gradient(fc.x_face_average(shift), fc.z_face_average(shift), dx, dz)
+            ux = ux - inverse_diagonal * shift_x
+            uz = uz - inverse_diagonal * shift_z
+            eps = eps_new
+
+            # ---- granular energy, implicit in Theta
+            mu = closures.shear_viscosity(eps, theta, material)
+            lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
+            p = self.pressure(eps, theta)
+            p_hat = p / theta
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
+            interior_x, interior_z = _interior_x(flux_x), _interior_z(flux_z)
+            div_interior = fc.divergence(interior_x, interior_z, dx, dz)
+            div_u = fc.divergence(ux_f, uz_f, dx, dz)
+            dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
+            duz_dx, duz_dz = self._velocity_gradient(uz, inlet.u_z, wall=wall_uz)
+            heating = (mu * (2.0 * dux_dx ** 2 + 2.0 * duz_dz ** 2 + (dux_dz + duz_dx) ** 2)
+                       + (lam - 2.0 / 3.0 * mu) * (dux_dx + duz_dz) ** 2)
+            heating = np.maximum(heating, 0.0)
+            energy_diagonal = 1.5 * (rho * eps_n / dt - div_interior + inflow_rate)
+            energy_diagonal = energy_diagonal + p_hat * np.maximum(div_u, 0.0)
+            energy_source = (1.5 * rho * eps_n * theta_n / dt + 1.5 * inflow_rate * inlet.theta_s
+                             + p_hat * np.maximum(-div_u, 0.0) * theta)
+            dissipated = closures.dissipation(eps, theta, material) if effects.dissipation else 0.0 * theta
+            sink_diagonal, sink_source = linearise_energy_sources(heating, dissipated, theta, energy_diagonal)
+            if effects.conduction:
+                k = closures.conductivity(eps, theta, material)
+                k_x, k_z = fc.x_face_average(k), fc.z_face_average(k)
+            else:
+                k_x = k_z = None
+            theta = self._solve("theta_s", Equation(energy_diagonal + sink_diagonal, energy_source + sink_source,
+                                                    1.5 * interior_x, 1.5 * interior_z, k_x, k_z), theta)
+            theta = floor_granular_temperature(theta, counters)
+
+            new = {"eps_s": eps, "u_x": ux, "u_z": uz, "theta_s": theta}
+            changes = {k: _relative_change(new[k], previous[k], self._scale_floor[k]) for k in PRIMARY}
+            change = max(changes.values())
+            counters["sweeps_total"] += 1
+            if sweep >= MIN_SWEEPS and change < tolerance:
+                self.last_outlet_flux = float(np.sum(flux_z[-1]) * dx)
+                return new, sweep, change
+            rising = rising + 1 if change > last_change else 0
+            if sweep >= DIVERGENCE_SWEEPS and rising >= 2:
+                # sweep-to-sweep changes grew twice in a row: this step will not
+                # converge; stop now instead of spending the remaining sweeps
+                raise StepTrip(max(changes, key=changes.get),
+                               f"sweeps diverge (change {last_change:.3g} -> {change:.3g} at sweep {sweep})")
+            last_change = change
+        raise StepTrip(max(changes, key=changes.get),
+                       f"sweeps did not converge in {max_sweeps} (last relative change {change:.3g})")
+
+    def _momentum_diagonal_estimate(self, eps_n, mu, dt, ux, uz, eps):
+        """a_P / V of the momentum equations (kg m-3 s-1): transient, convective and
+        viscous parts; it sets the strength of Rhie-Chow and of the eps correction,
+        not the converged solution's equations."""
+        rho, dx, dz = self.rho, self.dx, self.dz
+        ux_f = fc.x_face_average(ux, wall_value=0.0)
+        uz_f = fc.z_face_average(uz, inlet_value=self.scene.inlet.u_z)
+        eps_xf, eps_zf = fc.x_face_average(eps), fc.z_face_average(eps, inlet_value=self.scene.inlet.eps_s)
+        fx = rho * eps_xf * np.abs(ux_f)
+        fz = rho * eps_zf * np.abs(uz_f)
+        convective = 0.5 * ((fx[:, 1:] + fx[:, :-1]) / dx + (fz[1:] + fz[:-1]) / dz)
+        mu_xf, mu_zf = fc.x_face_average(mu), fc.z_face_average(mu)
+        viscous = (mu_xf[:, 1:] + mu_xf[:, :-1]) / dx ** 2 + (mu_zf[1:] + mu_zf[:-1]) / dz ** 2
+        viscous[:, 0] += mu[:, 0] / dx ** 2  # the wall face sits half a cell away
+        viscous[:, -1] += mu[:, -1] / dx ** 2
+        return rho * eps_n / dt + convective + viscous + 1e-12
+
+    def _velocity_gradient(self, u, inlet_value, wall):
+        """Cell gradient (d/dx, d/dz) of a velocity component with its boundary values."""
+        return fc.gradient(fc.x_face_average(u, wall_value=wall),
+                           fc.z_face_average(u, inlet_value=inlet_value), self.dx, self.dz)
+
+
+def _interior_x(x_faces: np.ndarray) -> np.ndarray:
+    out = x_faces.copy()
+    out[:, 0] = out[:, -1] = 0.0
+    return out
+
+
+def _interior_z(z_faces: np.ndarray) -> np.ndarray:
+    out = z_faces.copy()
+    out[0] = out[-1] = 0.0
+    return out
+
+
+def _z_face_cross(cell: np.ndarray) -> np.ndarray:
+    """A tangential derivative on z-faces: mean inside, zero at the uniform inlet, the
+    cell value at the outlet."""
+    return fc.z_face_average(cell, inlet_value=0.0)
+
+
+def _relative_change(new: np.ndarray, old: np.ndarray, floor: float) -> float:
+    """RMS sweep-to-sweep change over the RMS value (or ``floor``, whichever is larger)."""
+    scale = max(float(np.sqrt(np.mean(new * new))), floor)
+    return float(np.sqrt(np.mean((new - old) ** 2))) / scale
+
+
+# --------------------------------------------------------------------------- driver
+
+def run(
+    scene: Scene,
+    state: SolverState | None = None,
+    checkpoint: Callable[[SolverState], None] | None = None,
+    progress: Callable[[dict], None] | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    backend: str = "direct",
+) -> SolverResult:
+    """Integrate ``scene`` from ``state`` (or from :func:`initial_state`) to
+    ``scene.time.end`` and average over its window.
+
+    Raises :class:`SolverFailure` (scene, time, variable, why) when a step fails even
+    at ``dt_min``.
+    """
+    solver = KTGFSolver(scene, backend=backend)
+    if state is None:
+        state = initial_state(scene)
+        state.dt = stable_initial_step(scene)
+    state = state.copy()
+    window = scene.time
+    settings = scene.solver
+    started = clock()
+    wall_before = state.counters.get("wall_s", 0.0)
+    last_checkpoint = started
+    end = window.end
+    while state.t < end - 1e-12 * max(end, 1.0):
+        dt = _step_to_milestone(state.t, min(state.dt, settings.dt_max), window)
+        try:
+            fields, sweeps, change = solver.advance(state.fields, dt, state.counters)
+        except StepTrip as trip:
+            state.counters["steps_rejected"] += 1
+            if dt * DT_CUT < settings.dt_min:
+                raise SolverFailure(
+                    f"scene {scene.name}: at t = {state.t:.6g} s, variable {trip.variable}: "
+                    f"{trip.reason}; the step could not be cut below dt_min = {settings.dt_min:g} s"
+                ) from None
+            state.dt = dt * DT_CUT
+            state.counters["dt_ceiling"] = CEILING_FRACTION * dt
+            state.counters["ceiling_steps"] = 0
+            if progress is not None:
+                progress({"t": state.t, "dt": dt, "rejected": str(trip), "step": state.step, "end": end})
+            continue
+        state.t += dt
+        state.step += 1
+        state.fields = fields
+        counters = state.counters
+        counters["dt_min_used"] = min(counters["dt_min_used"], dt)
+        counters["dt_max_used"] = max(counters["dt_max_used"], dt)
+        if window.average_start - 1e-12 <= state.t - dt and state.t <= window.average_end + 1e-12:
+            _accumulate(state, dt, solver.last_outlet_flux)
+        state.dt = next_step(state.dt, dt, sweeps, counters, settings.dt_max)
+        counters["wall_s"] = wall_before + (clock() - started)
+        if progress is not None:
+            progress({"t": state.t, "dt": dt, "sweeps": sweeps, "change": change,
+                      "step": state.step, "end": end})
+        now = clock()
+        if checkpoint is not None and now - last_checkpoint >= settings.checkpoint_seconds:
+            checkpoint(state.copy())
+            last_checkpoint = now
+    state.counters["wall_s"] = wall_before + (clock() - started)
+    return _result(scene, solver, state)
+
+
+def next_step(planned: float, taken: float, sweeps: int, counters: dict, dt_max: float) -> float:
+    """The adaptive step: grow by DT_GROWTH after a step that converged within
+    EASY_SWEEPS sweeps, but stay under the ceiling left by the last rejected step
+    (CEILING_FRACTION of it), which itself grows by CEILING_GROWTH after
+    CEILING_RELEASE_STEPS easy steps at it, so dt neither oscillates across the limit
+    nor stays below it for good. A step shortened to land on a milestone keeps the
+    planned size."""
+    if taken < planned * 0.999:
+        return planned
+    ceiling = counters.get("dt_ceiling", np.inf)
+    if sweeps <= EASY_SWEEPS:
+        if taken >= ceiling * 0.999:
+            counters["ceiling_steps"] = counters.get("ceiling_steps", 0) + 1
+            if counters["ceiling_steps"] >= CEILING_RELEASE_STEPS:
+                counters["dt_ceiling"] = ceiling * CEILING_GROWTH
+                counters["ceiling_steps"] = 0
+        planned = min(taken * DT_GROWTH, counters.get("dt_ceiling", np.inf))
+    return min(planned, dt_max)
+
+
+def _step_to_milestone(t: float, dt: float, window) -> float:
+    """Shorten ``dt`` so that steps land on the window's start and end and the run's end."""
+    for milestone in (window.average_start, window.average_end, window.end):
+        if t < milestone - 1e-12 and t + dt > milestone:
+            return milestone - t
+    return dt
+
+
+def _accumulate(state: SolverState, dt: float, outlet_flux: float) -> None:
+    for name, values in state.fields.items():
+        if name not in state.sums:
+            state.sums[name] = np.zeros_like(values)
+            state.squares[name] = np.zeros_like(values)
+        state.sums[name] += dt * values
+        state.squares[name] += dt * values * values
+    state.weight += dt
+    state.samples += 1
+    state.outflow_sum += dt * outlet_flux
+
+
+def _result(scene: Scene, solver: KTGFSolver, state: SolverState) -> SolverResult:
+    if state.weight <= 0.0:
+        raise SolverFailure(f"scene {scene.name}: no step fell inside the averaging window")
+    mean = {k: state.sums[k] / state.weight for k in PRIMARY}
+    std = {k: np.sqrt(np.maximum(state.squares[k] / state.weight - mean[k] ** 2, 0.0)) for k in PRIMARY}
+    inlet = scene.inlet
+    mass_in = scene.material.particle_density * inlet.eps_s * inlet.u_z * scene.geometry.width
+    return SolverResult(
+        mean=mean, std=std, samples=state.samples, state=state, terms=solver.terms,
+        mass_in=mass_in, mass_out_final=solver.last_outlet_flux,
+        mass_out_mean=state.outflow_sum / state.weight,
+    )

@@ -1,0 +1,296 @@
+"""``pipeline run cfd``: the CFD reference, ``results/reference/<scene>.nc``.
+
+The solver (:mod:`cfd.solver`) does the numerics and never touches a file; this stage
+hands it a checkpoint callable (HDF5 via h5py under ``results/reference/checkpoints/``,
+written atomically) and a progress callable (a tqdm bar), writes the time-averaged
+field through :mod:`pipeline.io` with its provenance, and prints a summary: mass
+balance, symmetry about x = 0 and steadiness over the averaging window.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cfd import solver
+from cfd.errors import BadInput
+from cfd.scene import Scene, load_scene
+from pipeline import io
+
+#: The attribute that names the solver version a reference was made with.
+SOLVER_VERSION_ATTR = "cfd_solver_version"
+BENCH_SCENES = ("pipe_tiny", "pipe_coarse")
+
+
+def reference_path(scene: Scene, results_root: Path) -> Path:
+    return Path(results_root) / "reference" / f"{scene.name}.nc"
+
+
+def checkpoint_path(scene: Scene, results_root: Path) -> Path:
+    return Path(results_root) / "reference" / "checkpoints" / f"{scene.name}.h5"
+
+
+def is_up_to_date(scene: Scene, path: Path) -> bool:
+    """The reference exists and was made from this scene text by this solver version."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        attrs = io.open_dataset(path).attrs
+    except BadInput:
+        return False
+    return (attrs.get("scene_sha256") == scene.content_hash
+            and str(attrs.get(SOLVER_VERSION_ATTR)) == solver.SOLVER_VERSION)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def save_checkpoint(state: solver.SolverState, scene: Scene, path: Path) -> Path:
+    """Write ``state`` to ``path`` (HDF5): a temporary file beside it, then a rename."""
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(handle)
+    try:
+        with h5py.File(temporary, "w") as store:
+            store.attrs["scene_sha256"] = scene.content_hash
+            store.attrs[SOLVER_VERSION_ATTR] = solver.SOLVER_VERSION
+            for key in ("t", "dt", "step", "weight", "samples", "outflow_sum"):
+                store.attrs[key] = getattr(state, key)
+            for group_name in ("fields", "sums", "squares"):
+                group = store.create_group(group_name)
+                for name, values in getattr(state, group_name).items():
+                    group.create_dataset(name, data=values)
+            counters = store.create_group("counters")
+            for name, value in state.counters.items():
+                counters.attrs[name] = float(value)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(scene: Scene, path: Path) -> solver.SolverState:
+    """Read a checkpoint made from this scene by this solver version."""
+    import h5py
+
+    with h5py.File(path, "r") as store:
+        if store.attrs["scene_sha256"] != scene.content_hash:
+            raise BadInput(f"{path}: checkpoint was made from another version of scene {scene.name!r}; "
+                           f"run without --resume to start again")
+        if str(store.attrs[SOLVER_VERSION_ATTR]) != solver.SOLVER_VERSION:
+            raise BadInput(f"{path}: checkpoint was made by solver version {store.attrs[SOLVER_VERSION_ATTR]}, "
+                           f"this is {solver.SOLVER_VERSION}; run without --resume to start again")
+        groups = {name: {key: np.array(store[name][key]) for key in store[name]}
+                  for name in ("fields", "sums", "squares")}
+        counters = {key: float(value) for key, value in store["counters"].attrs.items()}
+        return solver.SolverState(
+            t=float(store.attrs["t"]), dt=float(store.attrs["dt"]), step=int(store.attrs["step"]),
+            weight=float(store.attrs["weight"]), samples=int(store.attrs["samples"]),
+            outflow_sum=float(store.attrs["outflow_sum"]), counters=counters, **groups,
+        )
+
+
+# --------------------------------------------------------------------------- the stage
+
+class _ProgressBar:
+    """tqdm over simulated time: t, dt, sweeps, the last sweep change, an ETA."""
+
+    def __init__(self, scene: Scene, start: float, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=scene.time.end, initial=start, unit="s(sim)", desc=f"cfd {scene.name}",
+                            bar_format="{l_bar}{bar}| {n:.3f}/{total:.1f} s [{elapsed}<{remaining}] {postfix}",
+                            file=sys.stderr, dynamic_ncols=True)
+        self.position = start
+
+    def __call__(self, info: dict) -> None:
+        if self.bar is None:
+            return
+        if "rejected" in info:
+            self.bar.set_postfix_str(f"dt={info['dt']:.2e} REJECTED: {info['rejected'][:60]}")
+            return
+        self.bar.update(info["t"] - self.position)
+        self.position = info["t"]
+        self.bar.set_postfix_str(f"t={info['t']:.4f} dt={info['dt']:.2e} sweeps={info['sweeps']} "
+                                 f"change={info['change']:.1e}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_cfd(scene: Scene, results_root: Path, resume: bool = False, progress: bool = True,
+            backend: str = "direct") -> Path:
+    """Solve ``scene`` and write ``results/reference/<scene>.nc``; returns its path.
+
+    With ``resume``, continues from the scene's checkpoint when there is one. A solver
+    failure raises :class:`cfd.errors.SolverFailure` and writes no reference file.
+    """
+    results_root = Path(results_root)
+    checkpoint_file = checkpoint_path(scene, results_root)
+    state = None
+    if resume and checkpoint_file.is_file():
+        state = load_checkpoint(scene, checkpoint_file)
+        print(f"resuming {scene.name} from {checkpoint_file} at t = {state.t:.4f} s", file=sys.stderr)
+    bar = _ProgressBar(scene, state.t if state else 0.0, progress)
+    try:
+        result = solver.run(scene, state=state, progress=bar,
+                            checkpoint=lambda s: save_checkpoint(s, scene, checkpoint_file),
+                            backend=backend)
+    finally:
+        bar.close()
+    save_checkpoint(result.state, scene, checkpoint_file)
+    dataset = reference_dataset(scene, result)
+    path = io.write_atomic(dataset, reference_path(scene, results_root))
+    print(summary(scene, result, path))
+    return path
+
+
+def diagnostics(scene: Scene, result: solver.SolverResult) -> dict[str, float]:
+    """Mass balance, symmetry and steadiness of a run, as plain numbers."""
+    mean = result.mean
+    symmetry = max(
+        float(np.max(np.abs(mean[name] + (1.0 if name == "u_x" else -1.0) * mean[name][:, ::-1])))
+        / (float(np.max(np.abs(mean[name]))) + 1e-300)
+        for name in solver.PRIMARY
+    )
+    steadiness = {f"temporal_std_max_{name}": float(np.max(result.std[name])) for name in solver.PRIMARY}
+    steadiness_relative = max(
+        float(np.max(result.std[name])) / (float(np.max(np.abs(mean[name]))) + 1e-300) for name in solver.PRIMARY
+    )
+    return {
+        "mass_in_kg_per_m_s": result.mass_in,
+        "mass_out_kg_per_m_s": result.mass_out_mean,
+        "mass_out_final_kg_per_m_s": result.mass_out_final,
+        "mass_balance_relative": abs(result.mass_out_mean - result.mass_in) / result.mass_in,
+        "mass_balance_final_relative": abs(result.mass_out_final - result.mass_in) / result.mass_in,
+        "symmetry_relative": symmetry,
+        "steadiness_relative": steadiness_relative,
+        **steadiness,
+    }
+
+
+def reference_dataset(scene: Scene, result: solver.SolverResult):
+    """The SPEC section 6 Dataset of a run: the window average, the derived fields, the
+    temporal standard deviation of each unknown and the provenance."""
+    import fipy
+
+    counters = result.state.counters
+    steps = result.state.step
+    fields = io.add_derived({name: result.mean[name] for name in solver.PRIMARY}, scene.material)
+    window = scene.time
+    numbers = diagnostics(scene, result)
+    attrs = {
+        **io.scene_attributes(scene),
+        SOLVER_VERSION_ATTR: solver.SOLVER_VERSION,
+        "solver_backend": "direct five-point assembly + SuperLU (FiPy terms as the reference backend)",
+        "fipy_version": fipy.__version__,
+        "project_version": io.project_version(),
+        "assembled_terms": ", ".join(result.terms),
+        "averaging_window_start_s": window.average_start,
+        "averaging_window_end_s": window.average_end,
+        "averaging_samples": result.samples,
+        "averaging": "dt-weighted time average of the end-of-step states over the window",
+        "simulated_time_s": result.state.t,
+        "wall_time_s": float(counters["wall_s"]),
+        "steps": steps,
+        "steps_rejected": int(counters["steps_rejected"]),
+        "sweeps_total": int(counters["sweeps_total"]),
+        "dt_min_s": float(counters["dt_min_used"]),
+        "dt_max_s": float(counters["dt_max_used"]),
+        "dt_mean_s": result.state.t / max(steps, 1),
+        "clip_eps_low": int(counters["clip_eps_low"]),
+        "clip_eps_high": int(counters["clip_eps_high"]),
+        "clip_theta_low": int(counters["clip_theta_low"]),
+        **numbers,
+    }
+    dataset = io.field_dataset(
+        scene.x_centres, scene.z_centres, fields,
+        title=f"KTGF granular pipe flow, scene {scene.name}: time average over "
+              f"[{window.average_start}, {window.average_end}] s",
+        source=f"granular-pinn {io.project_version()} cfd solver v{solver.SOLVER_VERSION} (FiPy {fipy.__version__})",
+        history=f"pipeline run cfd --scene {scene.name}",
+        attrs=attrs,
+    )
+    for name in solver.PRIMARY:
+        units, long_name = io.PRIMARY[name]
+        std = result.std[name]
+        if not np.all(np.isfinite(std)):
+            raise ValueError(f"{name}: non-finite temporal standard deviation")
+        dataset[f"{name}_temporal_std"] = (
+            (io.Z, io.X), std,
+            {"units": units, "long_name": f"temporal standard deviation of the {long_name} over the window"},
+        )
+    return dataset
+
+
+def summary(scene: Scene, result: solver.SolverResult, path: Path | None = None) -> str:
+    numbers = diagnostics(scene, result)
+    counters = result.state.counters
+    lines = [
+        f"cfd {scene.name}: t = {result.state.t:.3f} s in {result.state.step} steps "
+        f"({int(counters['steps_rejected'])} rejected, {int(counters['sweeps_total'])} sweeps), "
+        f"wall {counters['wall_s']:.1f} s, {counters['wall_s'] / max(result.state.step, 1):.3f} s/step",
+        f"  dt in [{counters['dt_min_used']:.3g}, {counters['dt_max_used']:.3g}] s; "
+        f"clips: eps<0 {int(counters['clip_eps_low'])}, eps high {int(counters['clip_eps_high'])}, "
+        f"theta floor {int(counters['clip_theta_low'])}",
+        f"  mass balance: in {numbers['mass_in_kg_per_m_s']:.6g}, out (window mean) "
+        f"{numbers['mass_out_kg_per_m_s']:.6g} kg m-1 s-1, relative {numbers['mass_balance_relative']:.2e}",
+        f"  symmetry about x = 0: {numbers['symmetry_relative']:.2e} (relative)",
+        f"  steadiness over [{scene.time.average_start}, {scene.time.average_end}] s "
+        f"({result.samples} samples): max temporal std / max |mean| = {numbers['steadiness_relative']:.2e}",
+    ]
+    if path is not None:
+        lines.append(f"  wrote {path}")
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    scene = load_scene(args.scene)
+    path = reference_path(scene, args.out)
+    if not args.resume and is_up_to_date(scene, path):
+        print(f"{path} is up to date (scene {scene.name}, solver v{solver.SOLVER_VERSION}); nothing to do")
+        return 0
+    run_cfd(scene, args.out, resume=args.resume, progress=True)
+    return 0
+
+
+def bench_main(args) -> int:
+    """Seconds per step and total wall time of the small scenes (full 10 s runs, no
+    file written), and the recorded figure of any committed reference."""
+    print(f"{'scene':<14} {'grid':>8} {'steps':>6} {'sweeps':>7} {'wall_s':>9} {'s/step':>8} {'s/sweep':>8}")
+    for name in BENCH_SCENES:
+        scene = load_scene(name)
+        started = time.perf_counter()
+        result = solver.run(scene)
+        wall = time.perf_counter() - started
+        steps = result.state.step
+        sweeps = int(result.state.counters["sweeps_total"])
+        print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {sweeps:>7} {wall:>9.1f} "
+              f"{wall / steps:>8.3f} {wall / sweeps:>8.4f}", flush=True)
+    for name in ("pipe",):
+        scene = load_scene(name)
+        path = reference_path(scene, getattr(args, "out", Path("results")))
+        if path.is_file():
+            attrs = io.open_dataset(path).attrs
+            steps = int(attrs.get("steps", 0)) or 1
+            print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {int(attrs.get('sweeps_total', 0)):>7} "
+                  f"{float(attrs.get('wall_time_s', float('nan'))):>9.1f} "
+                  f"{float(attrs.get('wall_time_s', float('nan'))) / steps:>8.3f}        (recorded in {path})")
+    return 0
+
+
+__all__ = ["run_cfd", "is_up_to_date", "main", "bench_main", "save_checkpoint", "load_checkpoint",
+           "reference_dataset", "diagnostics", "summary"]

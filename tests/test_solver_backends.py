@@ -1,0 +1,49 @@
+"""The direct five-point assembly solves the same equations as FiPy's terms."""
+
+import numpy as np
+import pytest
+
+from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_direct_assembly_matches_fipy_terms(seed):
+    from fipy import Grid2D
+
+    nx, nz, dx, dz = 6, 9, 0.01, 0.02
+    rng = np.random.default_rng(seed)
+    mesh = Grid2D(dx=dx, dy=dz, nx=nx, ny=nz)
+    dirichlet = {"walls_and_inlet": Dirichlet(inlet=1.5, walls=0.3), "free": Dirichlet(),
+                 "inlet_only": Dirichlet(inlet=2.0)}
+    direct = DirectBackend(nx, nz, dx, dz, dirichlet)
+    fipy_backend = FipyBackend(mesh, nx, nz, dirichlet, list(dirichlet), {})
+    for name in dirichlet:
+        equation = Equation(
+            diagonal=rng.uniform(1.0, 2.0, (nz, nx)), source=rng.uniform(-1.0, 1.0, (nz, nx)),
+            flux_x=rng.uniform(-1.0, 1.0, (nz, nx + 1)), flux_z=rng.uniform(-1.0, 1.0, (nz + 1, nx)),
+            gamma_x=rng.uniform(1e-3, 1e-2, (nz, nx + 1)), gamma_z=rng.uniform(1e-3, 1e-2, (nz + 1, nx)),
+        )
+        equation.flux_x[:, [0, -1]] = 0.0
+        equation.flux_z[[0, -1]] = 0.0
+        ours = direct.solve(name, equation, np.zeros((nz, nx)))
+        theirs = fipy_backend.solve(name, equation, np.zeros((nz, nx)))
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
+
+
+def test_reused_factors_solve_to_round_off():
+    nx, nz = 8, 12
+    rng = np.random.default_rng(3)
+    backend = DirectBackend(nx, nz, 0.01, 0.01, {"phi": Dirichlet(inlet=1.0)})
+
+    def equation(scale):
+        return Equation(np.full((nz, nx), 5.0 * scale), rng.uniform(0, 1, (nz, nx)),
+                        np.zeros((nz, nx + 1)), np.full((nz + 1, nx), 0.02) * np.r_[0, np.ones(nz - 1), 0][:, None],
+                        np.full((nz, nx + 1), 1e-4), np.full((nz + 1, nx), 1e-4))
+
+    backend.solve("phi", equation(1.0), np.zeros((nz, nx)))
+    changed = equation(1.05)
+    reused = backend.solve("phi", changed, np.zeros((nz, nx)))
+    assert backend.reused == 1
+    backend.forget()
+    fresh = backend.solve("phi", changed, np.zeros((nz, nx)))
+    np.testing.assert_allclose(reused, fresh, rtol=1e-10)
