@@ -72,7 +72,9 @@ class Preset:
     decay from ``learning_rate`` to ``final_learning_rate`` over the run), after
     ``warmup`` iterations of linear ramp. ``batch_size``: collocation points per step,
     drawn uniformly with replacement from all cell centres (None: every cell centre
-    every step, the paper's full batch).
+    every step, the paper's full batch). ``polish_iterations``: the last iterations of a
+    run are L-BFGS (strong-Wolfe line search, ``polish_history`` pairs) on one fixed
+    draw of ``batch_size`` collocation points instead of Adam.
     """
 
     name: str
@@ -82,6 +84,8 @@ class Preset:
     batch_size: int | None = None
     warmup: int = 0
     weight: DynamicWeight = field(default_factory=DynamicWeight)
+    polish_iterations: int = 0
+    polish_history: int = 50
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -279,6 +283,33 @@ def _snapshot(model, optimizer, generator, step, lr_factor) -> dict:
     }
 
 
+def _make_polisher(model: GranularPINN, preset: Preset) -> torch.optim.LBFGS:
+    """One L-BFGS iteration per call of ``step`` (so that checkpoints and the monitor
+    keep their rhythm), with a strong-Wolfe line search."""
+    return torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, history_size=preset.polish_history,
+                             line_search_fn="strong_wolfe")
+
+
+def _polish_step(model, polisher, compute_terms, points, w_data):
+    """One L-BFGS iteration; the terms at the last evaluation, or None when the loss or
+    the weights went non-finite."""
+    evaluated = {}
+
+    def closure():
+        polisher.zero_grad(set_to_none=True)
+        terms = weighted_total(compute_terms(points), w_data)
+        if torch.isfinite(terms["loss"]):
+            terms["loss"].backward()
+        evaluated["terms"] = terms
+        return terms["loss"]
+
+    polisher.step(closure)
+    terms = evaluated["terms"]
+    if not bool(torch.isfinite(terms["loss"])) or not _all_finite(model.parameters()):
+        return None
+    return terms
+
+
 def _all_finite(tensors) -> bool:
     return all(bool(torch.isfinite(t).all()) for t in tensors if t is not None)
 
@@ -314,6 +345,8 @@ def train(
     batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
 
     compute_terms = compiled_loss_terms(model, problem, budget.compile)
+    polish_start = total - min(preset.polish_iterations, total)
+    polish = {"optimizer": None, "index": None, "stopped": False}
     step, lr_factor, wall_offset = 0, 1.0, 0.0
     history = new_history()
     if state is not None:
@@ -323,6 +356,10 @@ def train(
         step, lr_factor = int(state["step"]), float(state["lr_factor"])
         wall_offset = float(state["wall_s"])
         history = copy.deepcopy(state["history"])
+        if "polish_optimizer" in state:
+            polish["index"] = state["polish_index"]
+            polish["optimizer"] = _make_polisher(model, preset)
+            polish["optimizer"].load_state_dict(state["polish_optimizer"])
 
     started = time.perf_counter()
 
@@ -342,6 +379,8 @@ def train(
             "budget": budget.name,
             "preset": preset.name,
             "iterations": total,
+            **({"polish_optimizer": polish["optimizer"].state_dict(), "polish_index": polish["index"]}
+               if polish["optimizer"] is not None else {}),
         }
 
     def record_monitor() -> None:
@@ -372,9 +411,72 @@ def train(
 
         bar = tqdm(total=total, initial=step, desc=f"train {budget.name}", unit="it", dynamic_ncols=True,
                    mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    def after_step(terms: dict, w_data: float, learning_rate: float) -> bool:
+        """Log, monitor, checkpoint; True when the wall-time guard says stop."""
+        nonlocal last_monitor
+        if step % budget.log_every == 0 or step == end:
+            log = history["log"]
+            log["step"].append(step)
+            log["wall_s"].append(wall())
+            log["learning_rate"].append(learning_rate)
+            log["w_data"].append(w_data)
+            for key in LOSS_TERMS:
+                log[key].append(float(terms[key].detach()))
+            if bar is not None:
+                bar.set_postfix({
+                    "loss": f"{log['loss'][-1]:.3e}",
+                    "mass": f"{log['loss_mass'][-1]:.2e}",
+                    "mom": f"{log['loss_momentum_x'][-1] + log['loss_momentum_z'][-1]:.2e}",
+                    "energy": f"{log['loss_energy'][-1]:.2e}",
+                    "data": f"{log['loss_data'][-1]:.2e}",
+                    "w_data": f"{w_data:.3f}",
+                }, refresh=False)
+        if bar is not None:
+            bar.update(1)
+        if monitor is not None and time.perf_counter() - last_monitor >= budget.monitor_seconds:
+            record_monitor()
+            last_monitor = time.perf_counter()
+        if checkpoint is not None and step % budget.checkpoint_every == 0 and step < end:
+            checkpoint(full_state())
+        if budget.max_wall_s is not None and wall() > budget.max_wall_s and step < end:
+            record_event(step, step, f"wall-time limit {budget.max_wall_s:g} s reached")
+            if bar is not None:
+                bar.write(f"wall-time limit {budget.max_wall_s:g} s reached at step {step} of {total}")
+            return True
+        return False
+
+    def record_event(at: int, restored_to: int, reason: str) -> None:
+        history["events"]["step"].append(at)
+        history["events"]["restored_to"].append(restored_to)
+        history["events"]["learning_rate_factor"].append(lr_factor)
+        history["events"]["reason"].append(reason)
+
     try:
         while step < end:
             w_data = preset.weight.data_weight(step, total)
+            if step >= polish_start:
+                if polish["optimizer"] is None:
+                    size = min(batch or n_collocation, n_collocation)
+                    polish["index"] = torch.randperm(n_collocation, generator=generator)[:size]
+                    polish["optimizer"] = _make_polisher(model, preset)
+                points = problem.collocation[polish["index"].to(problem.collocation.device)]
+                terms = _polish_step(model, polish["optimizer"], compute_terms, points, w_data)
+                if terms is None:
+                    model.load_state_dict(snapshot["model"])
+                    record_event(step, snapshot["step"], "non-finite loss in the L-BFGS polish: polish stopped")
+                    if bar is not None:
+                        bar.write(f"non-finite loss in the L-BFGS polish at step {step}: restored step "
+                                  f"{snapshot['step']} and stopped")
+                    step = snapshot["step"]
+                    polish["optimizer"] = None
+                    break
+                step += 1
+                if step % snapshot_every == 0:
+                    snapshot = _snapshot(model, optimizer, generator, step, lr_factor)
+                if after_step(terms, w_data, 1.0):
+                    break
+                continue
+
             learning_rate = preset.learning_rate_at(step, total) * lr_factor
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate
@@ -400,10 +502,7 @@ def train(
                 optimizer.load_state_dict(snapshot["optimizer"])
                 generator.set_state(snapshot["generator"])
                 lr_factor = snapshot["lr_factor"] * 0.5 ** failures
-                history["events"]["step"].append(step)
-                history["events"]["restored_to"].append(snapshot["step"])
-                history["events"]["learning_rate_factor"].append(lr_factor)
-                history["events"]["reason"].append("non-finite loss or gradient")
+                record_event(step, snapshot["step"], "non-finite loss or gradient")
                 step = snapshot["step"]
                 if bar is not None:
                     bar.n = step
@@ -415,38 +514,7 @@ def train(
                 failures = 0
             if step % snapshot_every == 0:
                 snapshot = _snapshot(model, optimizer, generator, step, lr_factor)
-
-            if step % budget.log_every == 0 or step == end:
-                log = history["log"]
-                log["step"].append(step)
-                log["wall_s"].append(wall())
-                log["learning_rate"].append(learning_rate)
-                log["w_data"].append(w_data)
-                for key in LOSS_TERMS:
-                    log[key].append(float(terms[key].detach()))
-                if bar is not None:
-                    bar.set_postfix({
-                        "loss": f"{log['loss'][-1]:.3e}",
-                        "mass": f"{log['loss_mass'][-1]:.2e}",
-                        "mom": f"{log['loss_momentum_x'][-1] + log['loss_momentum_z'][-1]:.2e}",
-                        "energy": f"{log['loss_energy'][-1]:.2e}",
-                        "data": f"{log['loss_data'][-1]:.2e}",
-                        "w_data": f"{w_data:.3f}",
-                    }, refresh=False)
-            if bar is not None:
-                bar.update(1)
-            if monitor is not None and time.perf_counter() - last_monitor >= budget.monitor_seconds:
-                record_monitor()
-                last_monitor = time.perf_counter()
-            if checkpoint is not None and step % budget.checkpoint_every == 0 and step < end:
-                checkpoint(full_state())
-            if budget.max_wall_s is not None and wall() > budget.max_wall_s and step < end:
-                history["events"]["step"].append(step)
-                history["events"]["restored_to"].append(step)
-                history["events"]["learning_rate_factor"].append(lr_factor)
-                history["events"]["reason"].append(f"wall-time limit {budget.max_wall_s:g} s reached")
-                if bar is not None:
-                    bar.write(f"wall-time limit {budget.max_wall_s:g} s reached at step {step} of {total}")
+            if after_step(terms, w_data, learning_rate):
                 break
     finally:
         if bar is not None:

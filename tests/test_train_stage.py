@@ -140,3 +140,29 @@ def test_probes_file_is_used_when_present(reference, tmp_path):
 def test_cuda_without_a_gpu_says_so(reference, tmp_path):
     with pytest.raises(BadInput, match="no CUDA device"):
         train_stage.run_train(SCENE, reference, None, tmp_path, budget=BUDGET, device="cuda", progress=False, threads=1)
+
+
+def test_checkpoint_round_trip_of_the_lbfgs_polish(tmp_path, monkeypatch):
+    from pinn import training
+
+    monkeypatch.setitem(training.PRESETS, "polish", training.Preset("polish", 1e-3, batch_size=30,
+                                                                    polish_iterations=3))
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(0), hidden_layers=2,
+                                   hidden_width=8).double()
+    rng = np.random.default_rng(1)
+    points = np.stack([rng.uniform(-0.06, 0.06, 50), rng.uniform(0, 0.84, 50)], axis=1)
+    values = np.stack([np.zeros(20), np.full(20, 2.0), np.full(20, 0.2), np.full(20, 1e-3)], axis=1)
+    problem = TrainingProblem.from_arrays(SCENE, points, points[:20], values, dtype=torch.float64)
+    budget = Budget("t", "polish", iterations=6, monitor_seconds=1e9)
+    state = copy.deepcopy(train(model, problem, budget, progress=False).state)
+    path = train_stage.write_checkpoint(state, tmp_path / "model.h5", {"stage": "test"})
+    loaded, _ = train_stage.read_checkpoint(path)
+    assert torch.equal(loaded["polish_index"], state["polish_index"])
+    original = state["polish_optimizer"]["state"][0]
+    restored = loaded["polish_optimizer"]["state"][0]
+    assert set(restored) == set(original)
+    for a, b in zip(original["old_dirs"], restored["old_dirs"]):
+        assert torch.equal(a, b)
+    polisher = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, history_size=50,
+                                 line_search_fn="strong_wolfe")
+    polisher.load_state_dict(loaded["polish_optimizer"])

@@ -153,3 +153,23 @@ def test_wall_time_guard_stops_early_and_says_so():
     result = train(model, problem, budget, progress=False)
     assert result.iterations == 1
     assert "wall-time limit" in result.state["history"]["events"]["reason"][0]
+
+
+def test_lbfgs_polish_resumes_exactly_and_lowers_the_loss(monkeypatch):
+    monkeypatch.setitem(PRESETS, "polish", training.Preset("polish", 2e-3, batch_size=128, polish_iterations=10))
+    budget = Budget("test", "polish", iterations=30, checkpoint_every=100, monitor_seconds=1e9, log_every=1)
+    problem = small_problem()
+    straight = small_model()
+    result = train(straight, problem, budget, seed=2, progress=False)
+    log = result.state["history"]["log"]
+    assert log["learning_rate"][20] == 1.0 and log["learning_rate"][19] != 1.0  # steps 21.. are L-BFGS
+    assert log["loss"][-1] < log["loss"][20]
+    assert "polish_optimizer" in result.state
+
+    saved = []
+    train(small_model(), problem, budget, seed=2, progress=False, stop_after=25,
+          checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    resumed = small_model(seed=5)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    for a, b in zip(straight.parameters(), resumed.parameters()):
+        assert torch.equal(a, b)
