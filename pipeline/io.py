@@ -132,6 +132,13 @@ def _coordinate(name: str, values: np.ndarray) -> xr.Variable:
                         "axis": "X" if name == X else "Y"})
 
 
+def _readable(path: str) -> None:
+    """Give a temporary file the mode an ordinary new file gets (mkstemp makes it 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
+
+
 def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
     """Write ``dataset`` to ``path`` with netCDF4 so that a crash leaves the old file or
     none, never a half-written one: write a temporary file beside it, then rename."""
@@ -141,6 +148,7 @@ def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
     os.close(handle)
     try:
         dataset.to_netcdf(temporary, engine="netcdf4", format="NETCDF4")
+        _readable(temporary)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
@@ -156,6 +164,7 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
     try:
         with os.fdopen(handle, "wb") as stream:
             stream.write(data)
+        _readable(temporary)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
