@@ -310,6 +310,9 @@ def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = F
             file.attrs["complete"] = bool(complete)
             file.attrs["written"] = io.now_utc()
             _encode(file.create_group("state"), state)
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(temporary, 0o666 & ~mask)  # mkstemp makes 0600; results are shared
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
