@@ -122,7 +122,8 @@ def profiles_figure(reference: xr.Dataset, reconstruction: xr.Dataset, material:
     for ax, name in zip(axes.ravel(), PROFILED):
         for row, height, colour in zip(rows, ANALYSIS_HEIGHTS, colours):
             ax.plot(x, truth[name][row], color=colour, lw=1.6, label=f"z = {height} m")
-            ax.plot(x, predicted[name][row], color=colour, lw=1.0, ls="--", marker="o", ms=2.0)
+            ax.plot(x, predicted[name][row], color=colour, lw=1.0, ls="--", marker="o", ms=2.0,
+                    markevery=max(1, x.size // 20))
         if name == "theta_s" or _wants_log(*(truth[name][row] for row in rows)):
             ax.set_yscale("log")
         ax.set_title(LABELS[name])

@@ -583,7 +583,8 @@ def normalise_field(dataset: xr.Dataset, origin: str, material: Material,
                            f"as {axis}; map them with --var x=NAME --var z=NAME")
         axes[axis] = (dim, coordinate)
     coordinates = {}
-    for axis, (dim, name) in axes.items():
+    for axis in (X, Z):
+        dim, name = axes[axis]
         values = _coordinate_values(dataset, name, dim, origin)
         values, unit_note = _to_si(values, dataset[name], "m", origin, f"'{name}' ({axis})")
         coordinates[axis] = values
