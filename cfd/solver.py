@@ -1,4 +1,5 @@
-"""Transient FiPy solver of the solids-only KTGF model (SPEC sections 1-2).
+"""Transient finite-volume solver of the solids-only KTGF model (SPEC sections 1-2),
+on a FiPy mesh with FiPy's terms or an equivalent direct assembly.
 
 Equations (SPEC section 1, paper eqs. 1-4 with the corrected signs), SI units,
 unknowns eps_s (1), u = (u_x, u_z) (m s-1), Theta_s (m2 s-2):
@@ -13,10 +14,14 @@ closure taken from :mod:`cfd.closures`. Only the terms the scene's
 :class:`cfd.scene.Effects` switch on are assembled; :func:`assembled_terms` lists them.
 
 Discretisation. Finite volumes on a FiPy ``Grid2D`` (cell-centred, collocated),
-first-order upwind convection, implicit (backward Euler) in time. Each equation is
-built once as a FiPy term sum whose coefficients are plain FiPy variables; a sweep only
-resets their values (from numpy, through the shared closures) and solves. Per step
-the sweeps are a segregated, SIMPLE-like solids-fraction correction:
+first-order upwind convection, implicit (backward Euler) in time. Each sweep solves
+four linear equations of one form (:mod:`cfd.linear`): either built once as FiPy
+terms whose coefficient variables are reset every sweep (``backend="fipy"``), or the
+same five-point matrices assembled in numpy and solved by SuperLU, reusing the LU
+factors as a BiCGSTAB preconditioner while they stay good (``backend="direct"``, the
+default: FiPy's Python-level assembly cost about twice the solve). The two agree to
+round-off. Per step the sweeps are a segregated, SIMPLE-like solids-fraction
+correction:
 
 1. momentum x and z, implicit in u (transient, upwind convection in the
    mass-consistent form ``div(F u) - u div F``, the viscous normal stress), with the
@@ -25,11 +30,13 @@ the sweeps are a segregated, SIMPLE-like solids-fraction correction:
    eps_s would bring through the pressure gradient (u' = -(V/a_P) dp/deps grad eps'):
    this adds ``-div(D grad(eps - eps*))``, D = rho eps (V/a_P) dp_s/deps, which
    vanishes at convergence but makes the stiff solids pressure act implicitly on
-   eps_s (the MFIX solids-fraction correction). Face velocities use Rhie-Chow
+   eps_s (the MFIX solids-fraction correction); dp_s/deps is the adiabatic slope
+   (Theta compressed with eps), which let the step grow about 20 % further. Face velocities use Rhie-Chow
    interpolation, so the collocated grid does not decouple;
-3. the granular energy, implicit in Theta (transient, convection, conduction, the
-   dissipation and the compressive part of the pressure work as implicit sinks), so
-   that Theta stays positive by construction.
+3. the granular energy, implicit in Theta (transient, convection, conduction; the
+   expansion work and the Newton-linearised dissipation minus viscous heating as
+   implicit sinks, see :func:`linearise_energy_sources`), so that Theta stays
+   positive by construction.
 
 The step is accepted when the sweep-to-sweep change of every unknown falls below
 ``scene.solver.tolerance``; the step size grows while that happens in few sweeps and
@@ -571,6 +578,7 @@ def run(
         counters = state.counters
         counters["dt_min_used"] = min(counters["dt_min_used"], dt)
         counters["dt_max_used"] = max(counters["dt_max_used"], dt)
+        counters["outlet_flux"] = solver.last_outlet_flux
         if window.average_start - 1e-12 <= state.t - dt and state.t <= window.average_end + 1e-12:
             _accumulate(state, dt, solver.last_outlet_flux)
         state.dt = next_step(state.dt, dt, sweeps, counters, settings.dt_max)
@@ -635,6 +643,6 @@ def _result(scene: Scene, solver: KTGFSolver, state: SolverState) -> SolverResul
     mass_in = scene.material.particle_density * inlet.eps_s * inlet.u_z * scene.geometry.width
     return SolverResult(
         mean=mean, std=std, samples=state.samples, state=state, terms=solver.terms,
-        mass_in=mass_in, mass_out_final=solver.last_outlet_flux,
+        mass_in=mass_in, mass_out_final=float(state.counters.get("outlet_flux", np.nan)),
         mass_out_mean=state.outflow_sum / state.weight,
     )

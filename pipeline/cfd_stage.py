@@ -214,7 +214,9 @@ def reference_dataset(scene: Scene, result: solver.SolverResult):
         "clip_eps_low": int(counters["clip_eps_low"]),
         "clip_eps_high": int(counters["clip_eps_high"]),
         "clip_theta_low": int(counters["clip_theta_low"]),
-        **numbers,
+        # a number that could not be measured (e.g. the final outflow of a run resumed
+        # after its end) is left out rather than written as NaN
+        **{key: value for key, value in numbers.items() if np.isfinite(value)},
     }
     dataset = io.field_dataset(
         scene.x_centres, scene.z_centres, fields,
