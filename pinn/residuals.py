@@ -161,7 +161,7 @@ def steady_residuals(fields: Fields, scene: Scene, calculus, *, terms: bool = Fa
         energy["dissipation"] = value(closures.dissipation(eps, theta, material))
 
     balance = {
-        "mass": {"convection": ddx(mass_flux_x) + ddz(mass_flux_z)},
+        "mass": {"flux_x": ddx(mass_flux_x), "flux_z": ddz(mass_flux_z)},
         "momentum_x": momentum_x,
         "momentum_z": momentum_z,
         "energy": energy,

@@ -163,14 +163,16 @@ def test_finite_difference_residuals_converge_at_second_order():
         assert order > 1.8, f"{equation}: observed order {order:.2f}"
 
 
-def _references():
-    found = [REPOSITORY / "results" / "reference" / f"{name}.nc" for name in ("pipe_tiny", "pipe_coarse", "pipe")]
-    return [path for path in found if path.is_file()]
+def _reference(name: str = "pipe") -> Path:
+    return REPOSITORY / "results" / "reference" / f"{name}.nc"
 
 
-def developed_region_imbalance(path: Path) -> dict[str, float]:
-    """RMS of each residual over the developed region (z > 0.15 m, two cells off the walls
-    and the outlet), relative to the RMS of its largest term."""
+def developed_region_balance(path: Path) -> dict[str, dict[str, float]]:
+    """RMS over the developed region (z > 0.15 m, two cells off the walls and the outlet)
+    of each residual, of its largest term, and for momentum of the residual with the
+    paper's printed sign of div(tau). The momentum and energy residuals are taken in
+    the non-conservative form (minus u e_m, minus 3/2 Theta e_m), so that the part of the
+    finite-difference mass imbalance they inherit is not counted twice."""
     from pipeline import io
 
     reference = io.read_field(path)
@@ -178,20 +180,34 @@ def developed_region_imbalance(path: Path) -> dict[str, float]:
     x, z = reference["x"].values, reference["z"].values
     fields = {name: reference[name].values for name in Fields._fields}
     balance = finite_difference_residuals(x, z, fields, scene, terms=True)
-    region = (z > 0.15)[:, None] & np.ones_like(x, dtype=bool)[None, :]
-    region[:, :2] = region[:, -2:] = False
-    region[-2:, :] = False
-    imbalance = {}
+    dx, dz = x[1] - x[0], z[1] - z[0]
+    region = ((z > 0.15) & (z < z[-1] - 1.5 * dz))[:, None] & (np.abs(x) < x[-1] - 1.5 * dx)[None, :]
+
+    def rms(values):
+        return float(np.sqrt(np.mean(values[region] ** 2)))
+
+    mass = sum(balance["mass"].values())
+    carried = {"mass": 0.0, "momentum_x": fields["u_x"] * mass, "momentum_z": fields["u_z"] * mass,
+               "energy": 1.5 * fields["theta_s"] * mass}
+    result = {}
     for equation, terms in balance.items():
-        total = sum(terms.values())
-        largest = max(np.sqrt(np.mean(term[region] ** 2)) for term in terms.values())
-        imbalance[equation] = float(np.sqrt(np.mean(total[region] ** 2)) / largest)
-    return imbalance
+        entry = {"residual": rms(sum(terms.values()) - carried[equation]),
+                 "largest_term": max(rms(term) for term in terms.values())}
+        if equation.startswith("momentum"):
+            entry["paper_sign"] = rms(sum(terms.values()) - 2.0 * terms["stress"] - carried[equation])
+        result[equation] = entry
+    return result
 
 
-@pytest.mark.skipif(not _references(), reason="no CFD reference in results/reference yet")
-@pytest.mark.parametrize("path", _references()[:1], ids=lambda p: p.stem)
-def test_cfd_reference_satisfies_the_pinn_residual_in_the_developed_region(path):
-    imbalance = developed_region_imbalance(path)
-    for equation, ratio in imbalance.items():
-        assert ratio < 0.2, f"{path.name} {equation}: residual is {ratio:.2f} of its largest term"
+@pytest.mark.skipif(not _reference().is_file(), reason="no CFD reference results/reference/pipe.nc yet")
+def test_cfd_reference_satisfies_the_pinn_residual_in_the_developed_region():
+    """The PINN's residual code on the CFD reference (finite-difference jets): small
+    against the size of its terms, and the corrected sign of div(tau) fits the CFD
+    field far better than the paper's printed one (a sign or closure mismatch between
+    the two stages would show here). Measured on pipe.nc (80 x 560): residual / largest
+    term 0.11 (mass), 0.13 (x), 0.09 (z), 0.07 (energy); the paper's sign 3x (x) and 6x (z) worse."""
+    balance = developed_region_balance(_reference())
+    for equation, entry in balance.items():
+        assert entry["residual"] < 0.2 * entry["largest_term"], (equation, entry)
+        if equation.startswith("momentum"):
+            assert entry["residual"] < 0.5 * entry["paper_sign"], (equation, entry)
