@@ -198,11 +198,14 @@ def stage_reference(case: Case, resume: bool = True, progress: bool = True) -> b
     written, so a bad file leaves ``results/`` as it was)."""
     if case.external_reference is None:
         path = case.reference_path
-        if path.is_file() and cfd_is_up_to_date(case.scene, path):
+        memo = lambda: _cfd_memo(case)  # noqa: E731
+        check = lambda: cfd_is_up_to_date(case.scene, path)  # noqa: E731
+        if path.is_file() and _verified(case, "cfd", memo, check):
             say(f"cfd       up to date   {path}")
             return False
         say(f"cfd       running      scene {case.scene.name} -> {path}")
         run_cfd(case.scene, case.results, resume=resume, progress=progress)
+        _verified(case, "cfd", memo, check)
         return True
     source = case.external_reference
     key = io.settings_sha256(stage="reference", file=io.file_sha256(source),
@@ -265,11 +268,63 @@ def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume
     """``reconstruction.nc`` and ``model.h5`` (the training stage's own module)."""
     _require(case.reference_path, "cfd")
     _require(case.probes_path, "sample")
-    if case.reconstruction_path.is_file() and train_is_up_to_date(case, budget, device):
+    memo = lambda: _train_memo(case, budget, device)  # noqa: E731
+    check = lambda: train_is_up_to_date(case, budget, device)  # noqa: E731
+    if case.reconstruction_path.is_file() and _verified(case, "train", memo, check):
         say(f"train     up to date   {case.reconstruction_path}")
         return False
     say(f"train     running      budget {budget!r} on {device} -> {case.run_dir}")
     run_train(case, budget, device, resume=resume, progress=progress)
+    _verified(case, "train", memo, check)
+    return True
+
+
+# The CFD and training stages decide for themselves whether their output is up to date,
+# but asking them means importing FiPy and torch (seconds). Once they have said yes, the
+# answer is remembered in run.json under a key of everything it rests on -- the input
+# and output files' bytes, the settings and the source of the code that decides -- so
+# an unchanged second call answers from the key alone and stays fast.
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _code_sha256(paths) -> str:
+    files = sorted(p for pattern in paths for p in _ROOT.glob(pattern) if p.is_file())
+    return io.settings_sha256(code=[[str(p.relative_to(_ROOT)), io.file_sha256(p)] for p in files])
+
+
+def _cfd_memo(case: Case) -> str:
+    return io.settings_sha256(stage="cfd", scene=case.scene.content_hash,
+                              reference=io.file_sha256(case.reference_path),
+                              code=_code_sha256(["cfd/*.py", "pipeline/cfd_stage.py", "pipeline/io.py"]))
+
+
+def _train_memo(case: Case, budget: str, device: str) -> str:
+    files = [case.reference_path, case.probes_path, case.reconstruction_path, case.model_path]
+    return io.settings_sha256(stage="train", scene=case.scene.content_hash, budget=budget, device=device,
+                              probes=case.probes,
+                              files=[io.file_sha256(p) if p.is_file() else None for p in files],
+                              code=_code_sha256(["pinn/*.py", "cfd/*.py", "pipeline/train_stage.py",
+                                                 "pipeline/io.py"]))
+
+
+def _read_log(case: Case) -> dict:
+    try:
+        return json.loads(case.run_log_path.read_text()) if case.run_log_path.is_file() else {}
+    except ValueError:
+        return {}
+
+
+def _verified(case: Case, stage: str, memo, check) -> bool:
+    """True when the stage's own ``check`` says its output is up to date, asked only
+    when the remembered key ``memo()`` has changed; a yes is remembered."""
+    key = memo()
+    log = _read_log(case)
+    if log.get("verified", {}).get(stage) == key:
+        return True
+    if not check():
+        return False
+    log.setdefault("verified", {})[stage] = memo()
+    io.write_bytes_atomic((json.dumps(log, indent=2) + "\n").encode(), case.run_log_path)
     return True
 
 
@@ -374,12 +429,7 @@ def stage_report(case: Case) -> bool:
 
 def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None) -> None:
     """Record in ``run.json`` that ``stage`` ran, how long it took and where."""
-    log = {}
-    if case.run_log_path.is_file():
-        try:
-            log = json.loads(case.run_log_path.read_text())
-        except ValueError:
-            log = {}
+    log = _read_log(case)
     log.setdefault("stages", {})[stage] = {"wall_s": round(wall_s, 3), "finished": io.now_utc(), **(extra or {})}
     log.update({"scene": case.scene.name, "case": case.name, "probes": case.probes,
                 "machine": machine_description()})

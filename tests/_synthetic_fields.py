@@ -88,6 +88,7 @@ class FakeStages:
     def __init__(self):
         self.cfd_calls = 0
         self.train_calls = 0
+        self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
 
     def run_cfd(self, scene, results, resume, progress):
@@ -103,6 +104,7 @@ class FakeStages:
     def cfd_is_up_to_date(self, scene, path):
         import netCDF4
 
+        self.checks += 1
         with netCDF4.Dataset(path) as handle:
             return getattr(handle, "fake_scene_sha256", None) == scene.content_hash
 
@@ -134,6 +136,7 @@ class FakeStages:
     def train_is_up_to_date(self, case, budget, device):
         import netCDF4
 
+        self.checks += 1
         with netCDF4.Dataset(case.reconstruction_path) as handle:
             return getattr(handle, "fake_key", None) == self._train_key(case, budget)
 

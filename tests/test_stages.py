@@ -60,6 +60,7 @@ def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
     assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
 
     before = _mtimes(tmp_path)
+    checks = fakes.checks
     started = time.perf_counter()
     code, text = _run(["run", "all", *TINY, *out], capsys)
     assert code == 0
@@ -67,6 +68,8 @@ def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
     assert "everything is up to date" in text and "nothing to do" in text
     assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
     assert _mtimes(tmp_path) == before
+    # their answers were remembered: no FiPy or torch import is needed to say so again
+    assert fakes.checks == checks
 
 
 def test_changed_settings_rerun_what_depends_on_them(tmp_path, fakes, fast_figures, capsys):
