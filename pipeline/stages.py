@@ -416,7 +416,8 @@ def stage_report(case: Case) -> bool:
         manifest = member.figures_dir / "manifest.json"
         parts.append([probes, io.file_sha256(member.scores_path),
                       io.file_sha256(manifest) if manifest.is_file() else None,
-                      io.file_sha256(member.run_log_path) if member.run_log_path.is_file() else None])
+                      # what ran and when, not the remembered checks, which change without a run
+                      io.settings_sha256(stages=_read_log(member).get("stages", {}))])
     key = io.settings_sha256(stage="report", parts=parts, version=report.REPORT_VERSION)
     if _recorded_key(case.report_path) == key:
         say(f"report    up to date   {case.report_path}")

@@ -267,6 +267,33 @@ def test_the_scenes_own_reference_given_as_reference_is_the_ordinary_case(tmp_pa
 
 
 REPO_REFERENCE = stages.Path(__file__).resolve().parent.parent / "results" / "reference" / "pipe_tiny.nc"
+PIPE_REFERENCE = REPO_REFERENCE.with_name("pipe.nc")
+
+
+@pytest.mark.skipif(not PIPE_REFERENCE.is_file(), reason="no committed CFD reference for pipe")
+def test_run_all_on_the_real_pipe_reference_renamed_and_regridded_mfix_style(tmp_path, monkeypatch, capsys):
+    """Issue 4's done-when: the committed CFD reference, regridded onto a 20 x 140 grid
+    and written with MFIX names and CGS units, through `run all --reference` with the
+    real training stage (a few iterations) and the real score, figures and report."""
+    from pinn import training
+
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
+    pipe = io.read_field(PIPE_REFERENCE)
+    coarse = load_scene("pipe_tiny")
+    mfix, truth = mfix_style(pipe, x=coarse.x_centres, z=coarse.z_centres)
+    io.write_atomic(mfix, tmp_path / "mfix_pipe.nc")
+    out = ["--out", str(tmp_path / "results"), "--budget", "test"]
+    assert main(["run", "all", "--reference", str(tmp_path / "mfix_pipe.nc"), *out]) == 0
+    case_dir = tmp_path / "results" / "mfix_pipe"
+    reference = io.read_field(case_dir / "reference.nc")
+    np.testing.assert_allclose(reference.u_z.values, truth.u_z.values, rtol=1e-12)
+    scores = json.loads((case_dir / "heights8" / "scores.json").read_text())
+    assert scores["iterations"] == 10 and set(scores["heights"]) == {"0.37425", "0.48825", "0.68475", "0.74925"}
+    assert (case_dir / "report.md").is_file()
+    capsys.readouterr()
+    assert main(["run", "all", "--reference", str(tmp_path / "mfix_pipe.nc"), *out]) == 0
+    assert "nothing to do" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(not REPO_REFERENCE.is_file(), reason="no CFD reference for pipe_tiny in results/reference")
