@@ -323,3 +323,14 @@ def test_run_all_real_cfd_and_training_on_pipe_tiny(tmp_path, capsys):
     started = time.perf_counter()
     assert main(["run", "all", *out]) == 0
     assert "nothing to do" in capsys.readouterr().out and time.perf_counter() - started < 5.0
+
+
+def test_study_sparsity_in_local_worker_processes(tmp_path, fakes, fast_figures, capsys):
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["study", "sparsity", *TINY, *out, "--workers", "2"]) == 0  # forked: the fakes hold there
+    text = capsys.readouterr().out
+    assert text.count("study     done") == 5
+    assert len((tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv").read_text().splitlines()) == 11
+    capsys.readouterr()
+    assert main(["study", "sparsity", *TINY, *out]) == 0
+    assert "train     running" not in capsys.readouterr().out
