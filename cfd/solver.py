@@ -223,11 +223,17 @@ def guard_velocity(name: str, velocity: np.ndarray, inlet_speed: float) -> None:
         raise StepTrip(name, f"|{name}| reached {peak:.3g} m/s, above the guard {limit:.3g} m/s")
 
 
-def guard_packing(eps_s: np.ndarray, eps_max: float) -> None:
-    """Trip when the solve put cells at or past packing (the step was too long)."""
+def guard_packing(eps_s: np.ndarray, eps_max: float, x: np.ndarray, z: np.ndarray) -> None:
+    """Trip when the solve put cells at or past the packing ceiling EPS_RATIO_CEILING
+    eps_max (g0 ~ 600 there): the step was too long, or the scene compacts beyond what
+    the kinetic-collisional closures can carry, and a dt cut decides which. Clipping
+    there instead would let a jammed flow pass as a converged one."""
+    ceiling = EPS_RATIO_CEILING * eps_max
     peak = float(np.max(eps_s))
-    if peak >= eps_max:
-        raise StepTrip("eps_s", f"reached {peak:.4f}, at or above eps_max = {eps_max}")
+    if peak >= ceiling:
+        row, column = np.unravel_index(int(np.argmax(eps_s)), eps_s.shape)
+        raise StepTrip("eps_s", f"reached {peak:.4f} at x = {x[column]:.4g} m, z = {z[row]:.4g} m, at or "
+                                f"above the packing ceiling {ceiling:.4f} ({EPS_RATIO_CEILING} eps_max)")
 
 
 def linearise_energy_sources(heating: np.ndarray, dissipated: np.ndarray, theta: np.ndarray,
@@ -425,7 +431,7 @@ class KTGFSolver:
             mass_source[0] += inlet_flux / dz
             eps_new = self._solve("eps_s", Equation(mass_diagonal, mass_source, rho * _interior_x(ux_f),
                                                     rho * _interior_z(uz_f), d_x, d_z), eps)
-            guard_packing(eps_new, material.eps_max)
+            guard_packing(eps_new, material.eps_max, scene.x_centres, scene.z_centres)
             eps_new = clip_solid_fraction(eps_new, material.eps_max, counters)
             # the velocity follows the pressure change that the eps correction implies
             shift = slope * (eps_new - eps)

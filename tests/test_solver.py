@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cfd import closures, solver
+from cfd.errors import SolverFailure
 from cfd.scene import load_scene, parse_scene
 
 
@@ -88,39 +89,60 @@ def effect_runs():
     base = shortened(smaller(load_scene("pipe_tiny"), 10, 70), end=0.6, start=0.5)
     variants = {
         "base": base.effects,
-        "gravity_against": dataclasses.replace(base.effects, gravity=(0.0, -9.81)),
+        # 1 m s-2: at -9.81 the 2 m/s inflow cannot climb past z = u^2/2g = 0.2 m, the
+        # channel fills and packs (stability_gravity_against shows that case)
+        "gravity_against": dataclasses.replace(base.effects, gravity=(0.0, -1.0)),
         "no_dissipation": dataclasses.replace(base.effects, dissipation=False),
         "no_conduction": dataclasses.replace(base.effects, conduction=False),
         "no_collisional_stress": dataclasses.replace(base.effects, collisional_stress=False),
         "no_bulk_viscosity": dataclasses.replace(base.effects, bulk_viscosity=False),
     }
-    return {name: solver.run(dataclasses.replace(base, effects=effects)).mean
-            for name, effects in variants.items()}
+    runs = {}
+    for name, effects in variants.items():
+        try:
+            runs[name] = solver.run(dataclasses.replace(base, effects=effects)).mean
+        except SolverFailure as failure:  # a named stop is an outcome too
+            runs[name] = failure
+    return runs
+
+
+def _fields(runs, name):
+    outcome = runs[name]
+    if isinstance(outcome, SolverFailure):
+        pytest.fail(f"{name}: {outcome}")
+    return outcome
 
 
 def test_gravity_against_the_flow_slows_the_core(effect_runs):
-    base, slowed = effect_runs["base"], effect_runs["gravity_against"]
+    base, slowed = _fields(effect_runs, "base"), _fields(effect_runs, "gravity_against")
     assert slowed["u_z"][-10:].max() < base["u_z"][-10:].max() - 0.01
 
 
 def test_no_dissipation_gives_hotter_granular_temperature(effect_runs):
-    assert effect_runs["no_dissipation"]["theta_s"].mean() > 1.5 * effect_runs["base"]["theta_s"].mean()
+    hotter, base = _fields(effect_runs, "no_dissipation"), _fields(effect_runs, "base")
+    assert hotter["theta_s"].mean() > 1.5 * base["theta_s"].mean()
 
 
 def test_no_conduction_keeps_the_wall_heat_at_the_wall(effect_runs):
-    base, insulated = effect_runs["base"], effect_runs["no_conduction"]
+    base, insulated = _fields(effect_runs, "base"), _fields(effect_runs, "no_conduction")
     assert insulated["theta_s"][-10:, 0].mean() > base["theta_s"][-10:, 0].mean()
 
 
-def test_without_collisional_pressure_the_core_packs_denser(effect_runs):
-    base, soft = effect_runs["base"], effect_runs["no_collisional_stress"]
-    assert soft["eps_s"].max() > base["eps_s"].max()
+def test_without_collisional_pressure_the_core_packs(effect_runs):
+    """Only the kinetic pressure eps rho Theta is left to resist the migration to the
+    cold core, and it does not: the core runs into the packing ceiling (a named stop),
+    or at least packs denser than with p_col."""
+    outcome = effect_runs["no_collisional_stress"]
+    if isinstance(outcome, SolverFailure):
+        assert "eps_s" in str(outcome) and "packing ceiling" in str(outcome)
+    else:
+        assert outcome["eps_s"].max() > _fields(effect_runs, "base")["eps_s"].max()
 
 
 def test_every_switch_changes_the_solution(effect_runs):
-    base = effect_runs["base"]
+    base = _fields(effect_runs, "base")
     for name, fields in effect_runs.items():
-        if name == "base":
+        if name == "base" or isinstance(fields, SolverFailure):
             continue
         difference = max(np.max(np.abs(fields[k] - base[k])) / np.max(np.abs(base[k])) for k in base)
         assert difference > 1e-4, name
