@@ -74,7 +74,15 @@ class Preset:
     drawn uniformly with replacement from all cell centres (None: every cell centre
     every step, the paper's full batch). ``polish_iterations``: the last iterations of a
     run are L-BFGS (strong-Wolfe line search, ``polish_history`` pairs) on one fixed
-    draw of ``batch_size`` collocation points instead of Adam.
+    draw of ``batch_size`` collocation points instead of Adam. ``data_warmup``: the first
+    iterations fit the probes alone, no residuals, with the temperature misfit taken
+    as (ln Th - ln Th')^2 instead of lambda_Th ((Th - Th')/u0^2)^2, so that the physics
+    starts from fields that already pass through the data. (Why the logarithm: under
+    the paper's term the many cold core probes pull softplus into its exponential tail,
+    where the gradient of the hot wall probes scales with Th itself and vanishes; the
+    wall temperatures then stay two decades low for thousands of steps. Measured on
+    pipe.nc: 2000 warm-up steps, 16 s, give a paper data loss of 3.6e-4 with the
+    logarithm and 2.9e-2 without.)
     """
 
     name: str
@@ -86,6 +94,7 @@ class Preset:
     weight: DynamicWeight = field(default_factory=DynamicWeight)
     polish_iterations: int = 0
     polish_history: int = 50
+    data_warmup: int = 0
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -281,6 +290,19 @@ def _snapshot(model, optimizer, generator, step, lr_factor) -> dict:
         "step": step,
         "lr_factor": lr_factor,
     }
+
+
+def warmup_terms(model: GranularPINN, problem: TrainingProblem) -> dict[str, torch.Tensor]:
+    """The data warm-up (see :class:`Preset`): the paper's data terms for the record, the
+    physics terms zero, and ``loss`` = the velocity and fraction terms plus
+    mean (ln Th - ln Th')^2."""
+    terms = data_losses(model, problem)
+    zero = torch.zeros((), dtype=problem.probe_values.dtype, device=problem.probe_values.device)
+    theta = model(problem.probe_points).theta_s
+    log_misfit = ((torch.log(theta) - torch.log(problem.probe_values[:, 3].clamp(min=TEMPERATURE_WEIGHT_FLOOR)))
+                  ** 2).mean()
+    loss = terms["loss_data_u_x"] + terms["loss_data_u_z"] + terms["loss_data_eps_s"] + log_misfit
+    return {**{name: zero for name in PHYSICS_TERMS}, **terms, "loss": loss}
 
 
 def _make_polisher(model: GranularPINN, preset: Preset) -> torch.optim.LBFGS:
@@ -480,13 +502,17 @@ def train(
             learning_rate = preset.learning_rate_at(step, total) * lr_factor
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate
-            if batch is None:
-                points = problem.collocation
-            else:
-                index = torch.randint(n_collocation, (batch,), generator=generator)
-                points = problem.collocation[index.to(problem.collocation.device)]
             optimizer.zero_grad(set_to_none=True)
-            terms = weighted_total(compute_terms(points), w_data)
+            if step < preset.data_warmup:
+                w_data = 1.0
+                terms = warmup_terms(model, problem)
+            else:
+                if batch is None:
+                    points = problem.collocation
+                else:
+                    index = torch.randint(n_collocation, (batch,), generator=generator)
+                    points = problem.collocation[index.to(problem.collocation.device)]
+                terms = weighted_total(compute_terms(points), w_data)
             loss = terms["loss"]
             finite = bool(torch.isfinite(loss))
             if finite:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import h5py
 import numpy as np
@@ -16,7 +17,16 @@ from pinn.training import Budget, TrainingProblem, make_optimizer, PRESETS, trai
 from pipeline import io, train_stage
 
 SCENE = load_scene("pipe_tiny")
-BUDGET = Budget("test", "fast", iterations=16, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
+BUDGET = Budget("test", "test_fast", iterations=16, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
+
+
+@pytest.fixture(autouse=True)
+def test_preset(monkeypatch):
+    """The fast recipe without its data warm-up, so that a few steps exercise the physics."""
+    from pinn import training
+
+    monkeypatch.setitem(training.PRESETS, "test_fast",
+                        dataclasses.replace(training.PRESETS["fast"], data_warmup=0, warmup=5))
 
 
 def synthetic_reference(path):
@@ -47,7 +57,7 @@ def small_state():
     points = np.stack([rng.uniform(-0.06, 0.06, 50), rng.uniform(0, 0.84, 50)], axis=1)
     values = np.stack([np.zeros(20), np.full(20, 2.0), np.full(20, 0.2), np.full(20, 1e-3)], axis=1)
     problem = TrainingProblem.from_arrays(SCENE, points, points[:20], values, dtype=torch.float64)
-    budget = Budget("t", "fast", iterations=6, checkpoint_every=3, monitor_seconds=0.0, log_every=2)
+    budget = Budget("t", "test_fast", iterations=6, checkpoint_every=3, monitor_seconds=0.0, log_every=2)
     result = train(model, problem, budget, progress=False, monitor=lambda m: {"l2_u_z": 0.25})
     return copy.deepcopy(result.state)
 
@@ -97,7 +107,7 @@ def test_run_train_writes_the_reconstruction_and_the_history(reference, tmp_path
     for name in io.VARIABLES:
         assert name in reconstruction
     attrs = reconstruction.attrs
-    assert attrs["probes"] == "heights8" and attrs["preset"] == "fast" and attrs["iterations"] == 16
+    assert attrs["probes"] == "heights8" and attrs["preset"] == "test_fast" and attrs["iterations"] == 16
     assert attrs["seed"] == 0 and attrs["wall_s"] > 0 and attrs["complete"] == 1
     state, file_attrs = train_stage.read_checkpoint(out / "model.h5")
     assert file_attrs["complete"]
@@ -107,7 +117,7 @@ def test_run_train_writes_the_reconstruction_and_the_history(reference, tmp_path
     assert np.allclose(reconstruction["mu_s"].values, io.add_derived(
         {k: reconstruction[k].values for k in io.PRIMARY}, SCENE.material)["mu_s"])
     assert train_stage.is_up_to_date(SCENE, reference, None, out, budget=BUDGET)
-    other = Budget("test", "fast", iterations=17, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
+    other = Budget("test", "test_fast", iterations=17, checkpoint_every=8, monitor_seconds=0.0, log_every=4)
     assert not train_stage.is_up_to_date(SCENE, reference, None, out, budget=other)
     assert not train_stage.is_up_to_date(SCENE, reference, None, out, budget=BUDGET, seed=1)
 
@@ -131,7 +141,7 @@ def test_probes_file_is_used_when_present(reference, tmp_path):
                                title="probes", source="tests", history="test", attrs={"strategy": "heights2"})
     probes_path = io.write_atomic(dataset, tmp_path / "probes.nc")
     path = train_stage.run_train(SCENE, reference, probes_path, tmp_path / "run",
-                                 budget=Budget("test", "fast", iterations=2, monitor_seconds=1e9), progress=False, threads=1)
+                                 budget=Budget("test", "test_fast", iterations=2, monitor_seconds=1e9), progress=False, threads=1)
     attrs = io.open_dataset(path).attrs
     assert attrs["probe_count"] == 40 and attrs["probes"] == "heights2"
 

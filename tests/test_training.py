@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -35,7 +36,13 @@ def small_model(seed: int = 0) -> GranularPINN:
                                   hidden_layers=2, hidden_width=16).double()
 
 
-TEST_BUDGET = Budget("test", "fast", iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=5)
+@pytest.fixture(autouse=True)
+def test_preset(monkeypatch):
+    """The fast recipe without its data warm-up, so that a few steps exercise the physics."""
+    monkeypatch.setitem(PRESETS, "test_fast", dataclasses.replace(PRESETS["fast"], data_warmup=0, warmup=5))
+
+
+TEST_BUDGET = Budget("test", "test_fast", iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=5)
 
 
 def test_dynamic_weight_follows_the_papers_schedule():
@@ -138,7 +145,7 @@ def test_non_finite_loss_restores_the_last_good_state_and_lowers_the_rate(monkey
 
 
 def test_monitor_is_recorded_against_wall_time():
-    budget = Budget("test", "fast", iterations=12, checkpoint_every=100, monitor_seconds=0.0, log_every=4)
+    budget = Budget("test", "test_fast", iterations=12, checkpoint_every=100, monitor_seconds=0.0, log_every=4)
     model, problem = small_model(), small_problem()
     result = train(model, problem, budget, progress=False, monitor=lambda m: {"l2_u_z": 0.5})
     monitor = result.state["history"]["monitor"]
@@ -148,7 +155,7 @@ def test_monitor_is_recorded_against_wall_time():
 
 
 def test_wall_time_guard_stops_early_and_says_so():
-    budget = Budget("test", "fast", iterations=50, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=0.0)
+    budget = Budget("test", "test_fast", iterations=50, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=0.0)
     model, problem = small_model(), small_problem()
     result = train(model, problem, budget, progress=False)
     assert result.iterations == 1
@@ -173,3 +180,19 @@ def test_lbfgs_polish_resumes_exactly_and_lowers_the_loss(monkeypatch):
     train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
     for a, b in zip(straight.parameters(), resumed.parameters()):
         assert torch.equal(a, b)
+
+
+def test_data_warmup_fits_the_probes_alone_then_hands_over_to_the_physics(monkeypatch):
+    monkeypatch.setitem(PRESETS, "warm", dataclasses.replace(PRESETS["fast"], data_warmup=10, warmup=0,
+                                                             batch_size=64))
+    budget = Budget("test", "warm", iterations=14, checkpoint_every=100, monitor_seconds=1e9, log_every=1)
+    model, problem = small_model(), small_problem()
+    log = train(model, problem, budget, progress=False).state["history"]["log"]
+    assert all(value == 0.0 for value in log["loss_mass"][:10]) and log["loss_mass"][10] > 0.0
+    assert all(w == 1.0 for w in log["w_data"][:10]) and log["w_data"][10] < 0.75
+    assert log["loss"][9] < log["loss"][0]  # the warm-up objective
+    terms = training.warmup_terms(model, problem)
+    expected = sum(float(terms[k].detach()) for k in ("loss_data_u_x", "loss_data_u_z", "loss_data_eps_s"))
+    with torch.no_grad():
+        log_misfit = float(((model(problem.probe_points).theta_s.log() - problem.probe_values[:, 3].log()) ** 2).mean())
+    assert float(terms["loss"].detach()) == pytest.approx(expected + log_misfit)
