@@ -288,9 +288,10 @@ def bench_main(args) -> int:
         if path.is_file():
             attrs = io.open_dataset(path).attrs
             steps = int(attrs.get("steps", 0)) or 1
-            print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {int(attrs.get('sweeps_total', 0)):>7} "
-                  f"{float(attrs.get('wall_time_s', float('nan'))):>9.1f} "
-                  f"{float(attrs.get('wall_time_s', float('nan'))) / steps:>8.3f}        (recorded in {path})")
+            sweeps = int(attrs.get("sweeps_total", 0)) or 1
+            wall = float(attrs.get("wall_time_s", float("nan")))
+            print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {sweeps:>7} {wall:>9.1f} "
+                  f"{wall / steps:>8.3f} {wall / sweeps:>8.4f}  (recorded in {path})")
     return 0
 
 

@@ -65,6 +65,7 @@ def test_grid_convergence_trend():
     row = int(np.argmin(np.abs(dataset["z"].values - 0.75)))
     values.append((_centre(dataset["eps_s"].values)[row], dataset["theta_s"].values[-1, [0, -1]].mean()))
     values = np.array(values)
+    print("centreline eps at z ~ 0.75 m, outlet wall Theta (20x140, 40x280, 80x560):", values.tolist())
     coarse_change = np.abs(values[1] - values[0])
     fine_change = np.abs(values[2] - values[1])
     assert np.all(fine_change < coarse_change), values
