@@ -110,10 +110,11 @@ class Preset:
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
     "paper": Preset("paper", 1e-4),
-    # Measured faster recipe (see the note in the issue): a higher initial rate with
-    # geometric decay, on random minibatches of collocation points.
+    # Measured faster recipe (pipe.nc, heights8, this 2-core machine; see the issue's
+    # note): a data warm-up with a log-temperature misfit, then Adam from 2e-3 decaying
+    # geometrically to 2e-5 on random minibatches of 4096 cell centres.
     "fast": Preset("fast", 2e-3, schedule="exponential", final_learning_rate=2e-5,
-                   batch_size=4096, warmup=100),
+                   batch_size=4096, warmup=100, data_warmup=3000),
 }
 
 
@@ -140,9 +141,13 @@ class Budget:
 
 
 BUDGETS = {
-    "quick": Budget("quick", "fast", iterations=2000, checkpoint_every=500, monitor_seconds=15.0, compile=True),
+    # A first look: the data warm-up and about a minute of physics (~3 min here).
+    "quick": Budget("quick", "fast", iterations=4000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
+                    max_wall_s=240.0),
+    # What `pipeline run all` uses: ~12-15 min at the 12-20 steps/s measured here,
+    # never more than 17 min of training.
     "default": Budget("default", "fast", iterations=12000, checkpoint_every=1000, monitor_seconds=30.0,
-                      compile=True),
+                      compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
 }
