@@ -70,7 +70,7 @@ from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend
 from cfd.scene import Scene
 
 #: Bumped whenever a change alters the numbers a run produces.
-SOLVER_VERSION = "1"
+SOLVER_VERSION = "2"
 
 PRIMARY = ("eps_s", "u_x", "u_z", "theta_s")
 
