@@ -111,10 +111,12 @@ PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
     "paper": Preset("paper", 1e-4),
     # Measured faster recipe (pipe.nc, heights8, this 2-core machine; see the issue's
-    # note): a data warm-up with a log-temperature misfit, then Adam from 2e-3 decaying
-    # geometrically to 2e-5 on random minibatches of 4096 cell centres.
-    "fast": Preset("fast", 2e-3, schedule="exponential", final_learning_rate=2e-5,
-                   batch_size=4096, warmup=100, data_warmup=3000),
+    # note): a data warm-up with a log-temperature misfit, then Adam from 3e-3 decaying
+    # geometrically to 3e-5 on random minibatches of 2048 cell centres. Against 2e-3,
+    # 4096 points and a 3000-step warm-up it reached full-field L2 eps_s 4.1e-2 rather
+    # than 5.2e-2 in less time; the paper preset was at 1.4 after the same 9 minutes.
+    "fast": Preset("fast", 3e-3, schedule="exponential", final_learning_rate=3e-5,
+                   batch_size=2048, warmup=100, data_warmup=5000),
 }
 
 
@@ -142,11 +144,11 @@ class Budget:
 
 BUDGETS = {
     # A first look: the data warm-up and about a minute of physics (~3 min here).
-    "quick": Budget("quick", "fast", iterations=4000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
+    "quick": Budget("quick", "fast", iterations=7000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
                     max_wall_s=240.0),
-    # What `pipeline run all` uses: ~12-15 min at the 12-20 steps/s measured here,
+    # What `pipeline run all` uses: ~9-12 min at the 20-30 steps/s measured here,
     # never more than 17 min of training.
-    "default": Budget("default", "fast", iterations=12000, checkpoint_every=1000, monitor_seconds=30.0,
+    "default": Budget("default", "fast", iterations=16000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
