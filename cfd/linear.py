@@ -22,6 +22,8 @@ linear solve on these grids (issue 2, item 5).
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +42,46 @@ REUSE_ITERATIONS = 8
 #: five-point matrices (80 x 560: 2.0e6 nonzeros in L + U against COLAMD's 3.3e6, a
 #: triangular solve in 4 ms against 8 ms; the pipe run 531 s against 1128 s).
 ORDERING = "MMD_AT_PLUS_A"
+
+
+#: The thread-count setters of the OpenBLAS builds numpy and scipy bundle.
+_OPENBLAS_SETTERS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                     ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+                     ("openblas_set_num_threads", "openblas_get_num_threads"))
+
+
+@contextlib.contextmanager
+def single_threaded_blas():
+    """Run the block with every loaded OpenBLAS on one thread, then restore it.
+
+    SuperLU's triangular solves and BiCGSTAB's dot products call BLAS on vectors of
+    44 800 entries; multi-threaded OpenBLAS on a machine whose cores are busy with
+    other jobs made a full-grid sweep 6x slower (1.56 s against 0.26 s, measured),
+    and one thread also fixes the summation order. Does nothing where no OpenBLAS is
+    loaded or /proc is absent (not Linux).
+    """
+    restore = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for setter, getter in _OPENBLAS_SETTERS:
+            if hasattr(library, setter) and hasattr(library, getter):
+                previous = getattr(library, getter)()
+                getattr(library, setter)(1)
+                restore.append((getattr(library, setter), previous))
+                break
+    try:
+        yield
+    finally:
+        for setter, previous in restore:
+            setter(previous)
 
 
 @dataclass(frozen=True)

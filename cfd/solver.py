@@ -66,7 +66,7 @@ import numpy as np
 from cfd import closures
 from cfd import faces as fc
 from cfd.errors import SolverFailure
-from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend
+from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend, single_threaded_blas
 from cfd.scene import Scene
 
 #: Bumped whenever a change alters the numbers a run produces.
@@ -550,6 +550,11 @@ def run(
     Raises :class:`SolverFailure` (scene, time, variable, why) when a step fails even
     at ``dt_min``.
     """
+    with single_threaded_blas():
+        return _integrate(scene, state, checkpoint, progress, clock, backend)
+
+
+def _integrate(scene, state, checkpoint, progress, clock, backend) -> SolverResult:
     solver = KTGFSolver(scene, backend=backend)
     if state is None:
         state = initial_state(scene)
