@@ -146,9 +146,10 @@ BUDGETS = {
     # A first look: the data warm-up and about a minute of physics (~3 min here).
     "quick": Budget("quick", "fast", iterations=7000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
                     max_wall_s=240.0),
-    # What `pipeline run all` uses: ~9-12 min at the 20-30 steps/s measured here,
-    # never more than 17 min of training.
-    "default": Budget("default", "fast", iterations=16000, checkpoint_every=1000, monitor_seconds=30.0,
+    # What `pipeline run all` uses: ~12-15 min at the 20-35 steps/s measured here
+    # (the slower decay of 24000 steps beat 16000 at equal wall time), never more than
+    # 17 min of training.
+    "default": Budget("default", "fast", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
