@@ -16,7 +16,7 @@ from pipeline import io
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 2
+REPORT_VERSION = 3
 
 #: The paper's full-field L2 relative errors (SPEC section 5).
 PAPER_FULL_FIELD = {
@@ -57,11 +57,23 @@ def _attributes(path: Path) -> dict:
 
 
 def _commit() -> str:
+    """The commit of the code that is running (not of the current directory: an
+    editable install runs its own tree), and whether that code differs from it."""
+    root = Path(__file__).resolve().parent.parent
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=5, cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=5, cwd=root).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "--", "cfd", "pinn", "pipeline"],
+                                 capture_output=True, text=True, timeout=5, cwd=root).stdout.split("\n")
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return f"unknown (code at {root})"
+    if not head:
+        return f"unknown (code at {root})"
+    dirty = sorted(line[3:] for line in changed if line.strip() and line[3:].endswith(".py"))
+    where = f"code at `{root}`"
+    if dirty:
+        return f"{head} ({where}, with uncommitted changes in {', '.join(dirty)})"
+    return f"{head} ({where})"
 
 
 def _seconds(value) -> str:
