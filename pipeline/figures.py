@@ -269,7 +269,7 @@ def history_figure(model_path: Path, title: str, path: Path) -> str:
     for name in weights:
         axes[1].plot(iterations, history[name], label=name)
     axes[1].set_xlabel("iteration")
-    axes[1].set_ylim(0.0, 1.0)
+    axes[1].set_ylim(0.0, 1.05)  # a data warm-up sits at w_data = 1
     axes[1].set_title("global weights")
     axes[1].legend(fontsize=8)
     for name in errors:

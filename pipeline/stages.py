@@ -38,7 +38,7 @@ from pipeline import io
 #: Key written into every output this module makes, and read back to decide skipping.
 KEY = "inputs_sha256"
 #: Bumped when pipeline/figures.py changes what it draws, so old figures are redrawn.
-FIGURES_VERSION = 1
+FIGURES_VERSION = 2
 
 
 @dataclass(frozen=True)
