@@ -100,3 +100,17 @@ def z_upwind(cell: np.ndarray, z_velocity: np.ndarray, inlet_value: float) -> np
     faces[0] = inlet_value
     faces[-1] = cell[-1]
     return faces
+
+
+def interior_x(x_faces: np.ndarray) -> np.ndarray:
+    """A copy of an x-face array with the two wall faces zeroed."""
+    out = x_faces.copy()
+    out[:, 0] = out[:, -1] = 0.0
+    return out
+
+
+def interior_z(z_faces: np.ndarray) -> np.ndarray:
+    """A copy of a z-face array with the inlet and outlet faces zeroed."""
+    out = z_faces.copy()
+    out[0] = out[-1] = 0.0
+    return out

@@ -228,7 +228,7 @@ class FipyBackend:
         coeff = self.coeff[name]
         coeff["diagonal"].setValue(equation.diagonal.ravel())
         coeff["source"].setValue(equation.source.ravel())
-        coeff["flux"].setValue(fc.face_vector(_interior_z(equation.flux_z), _interior_x(equation.flux_x)))
+        coeff["flux"].setValue(fc.face_vector(fc.interior_z(equation.flux_z), fc.interior_x(equation.flux_x)))
         if equation.gamma_x is not None:
             coeff["gamma"].setValue(fc.to_fipy_faces(equation.gamma_z, equation.gamma_x))
         var = self.var[name]
@@ -240,13 +240,3 @@ class FipyBackend:
         return np.array(var.value).reshape(self.nz, self.nx)
 
 
-def _interior_x(x_faces: np.ndarray) -> np.ndarray:
-    out = x_faces.copy()
-    out[:, 0] = out[:, -1] = 0.0
-    return out
-
-
-def _interior_z(z_faces: np.ndarray) -> np.ndarray:
-    out = z_faces.copy()
-    out[0] = out[-1] = 0.0
-    return out

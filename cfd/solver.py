@@ -380,7 +380,7 @@ class KTGFSolver:
             inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
             ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
             flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
-            interior_x, interior_z = _interior_x(flux_x), _interior_z(flux_z)
+            interior_x, interior_z = fc.interior_x(flux_x), fc.interior_z(flux_z)
             # the outlet face is left out of div F: it then adds nothing to
             # div(F u) - u div F, which is the zero-gradient outflow
             div_interior = fc.divergence(interior_x, interior_z, dx, dz)
@@ -429,8 +429,8 @@ class KTGFSolver:
                                                 d_z * fc.z_face_difference(eps, dz), dx, dz)
             mass_source = rho * eps_n / dt - explicit_correction
             mass_source[0] += inlet_flux / dz
-            eps_new = self._solve("eps_s", Equation(mass_diagonal, mass_source, rho * _interior_x(ux_f),
-                                                    rho * _interior_z(uz_f), d_x, d_z), eps)
+            eps_new = self._solve("eps_s", Equation(mass_diagonal, mass_source, rho * fc.interior_x(ux_f),
+                                                    rho * fc.interior_z(uz_f), d_x, d_z), eps)
             guard_packing(eps_new, material.eps_max, scene.x_centres, scene.z_centres)
             eps_new = clip_solid_fraction(eps_new, material.eps_max, counters)
             # the velocity follows the pressure change that the eps correction implies
@@ -447,7 +447,7 @@ class KTGFSolver:
             p_hat = p / theta
             ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
             flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
-            interior_x, interior_z = _interior_x(flux_x), _interior_z(flux_z)
+            interior_x, interior_z = fc.interior_x(flux_x), fc.interior_z(flux_z)
             div_interior = fc.divergence(interior_x, interior_z, dx, dz)
             div_u = fc.divergence(ux_f, uz_f, dx, dz)
             dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
@@ -508,18 +508,6 @@ class KTGFSolver:
         """Cell gradient (d/dx, d/dz) of a velocity component with its boundary values."""
         return fc.gradient(fc.x_face_average(u, wall_value=wall),
                            fc.z_face_average(u, inlet_value=inlet_value), self.dx, self.dz)
-
-
-def _interior_x(x_faces: np.ndarray) -> np.ndarray:
-    out = x_faces.copy()
-    out[:, 0] = out[:, -1] = 0.0
-    return out
-
-
-def _interior_z(z_faces: np.ndarray) -> np.ndarray:
-    out = z_faces.copy()
-    out[0] = out[-1] = 0.0
-    return out
 
 
 def _z_face_cross(cell: np.ndarray) -> np.ndarray:
