@@ -9,9 +9,7 @@ balance, symmetry about x = 0 and steadiness over the averaging window.
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -54,11 +52,7 @@ def save_checkpoint(state: solver.SolverState, scene: Scene, path: Path) -> Path
     """Write ``state`` to ``path`` (HDF5): a temporary file beside it, then a rename."""
     import h5py
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
+    with io.atomic_output(path) as temporary:
         with h5py.File(temporary, "w") as store:
             store.attrs["scene_sha256"] = scene.content_hash
             store.attrs[SOLVER_VERSION_ATTR] = solver.SOLVER_VERSION
@@ -71,11 +65,7 @@ def save_checkpoint(state: solver.SolverState, scene: Scene, path: Path) -> Path
             counters = store.create_group("counters")
             for name, value in state.counters.items():
                 counters.attrs[name] = float(value)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def load_checkpoint(scene: Scene, path: Path) -> solver.SolverState:

@@ -9,6 +9,7 @@ centres in metres, strictly increasing), data variables ``u_x``, ``u_z`` (m s-1)
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -132,44 +133,41 @@ def _coordinate(name: str, values: np.ndarray) -> xr.Variable:
                         "axis": "X" if name == X else "Y"})
 
 
-def _readable(path: str) -> None:
-    """Give a temporary file the mode an ordinary new file gets (mkstemp makes it 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
+@contextlib.contextmanager
+def atomic_output(path: str | Path):
+    """Yield a temporary path beside ``path``; on a clean exit rename it onto ``path``.
 
-
-def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
-    """Write ``dataset`` to ``path`` with netCDF4 so that a crash leaves the old file or
-    none, never a half-written one: write a temporary file beside it, then rename."""
+    A crash (or any exception) inside the block leaves the old file or none, never a
+    half-written one, and removes the temporary file. The result gets the mode an
+    ordinary new file gets (mkstemp makes 0600; results are shared and committed).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(handle)
     try:
-        dataset.to_netcdf(temporary, engine="netcdf4", format="NETCDF4")
-        _readable(temporary)
+        yield Path(temporary)
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(temporary, 0o666 & ~mask)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
-    return path
+
+
+def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
+    """Write ``dataset`` to ``path`` with netCDF4, atomically (:func:`atomic_output`)."""
+    with atomic_output(path) as temporary:
+        dataset.to_netcdf(temporary, engine="netcdf4", format="NETCDF4")
+    return Path(path)
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
-    """Atomic write of a small file (JSON, Markdown): temporary file, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        _readable(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    """Atomic write of a small file (JSON, Markdown), through :func:`atomic_output`."""
+    with atomic_output(path) as temporary:
+        temporary.write_bytes(data)
+    return Path(path)
 
 
 def open_dataset(path: str | Path) -> xr.Dataset:

@@ -28,7 +28,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import h5py
@@ -298,11 +297,7 @@ def _decode(group: h5py.Group):
 
 def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = False) -> Path:
     """Write a training state to ``path`` atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
+    with io.atomic_output(path) as temporary:
         with h5py.File(temporary, "w") as file:
             file.attrs["format"] = CHECKPOINT_FORMAT
             file.attrs["settings_json"] = json.dumps(settings, sort_keys=True)
@@ -310,14 +305,7 @@ def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = F
             file.attrs["complete"] = bool(complete)
             file.attrs["written"] = io.now_utc()
             _encode(file.create_group("state"), state)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(temporary, 0o666 & ~mask)  # mkstemp makes 0600; results are shared
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def read_checkpoint(path: Path) -> tuple[dict, dict]:
