@@ -114,3 +114,72 @@ def interior_z(z_faces: np.ndarray) -> np.ndarray:
     out = z_faces.copy()
     out[0] = out[-1] = 0.0
     return out
+
+
+# --------------------------------------------------------------------------- convection
+
+#: Face-value rules for convected quantities: first-order upwind, or an upwind cell
+#: value plus half a limited slope (MUSCL, van Leer 1979), with one of three TVD
+#: limiters of the slope pair (a, b) = (phi_D - phi_U, phi_U - phi_UU):
+#:   van_leer  2 a b / (a + b)                       (van Leer 1974, harmonic)
+#:   minmod    sign(a) min(|a|, |b|)                 (Roe 1986)
+#:   mc        sign(a) min(2|a|, 2|b|, (|a|+|b|)/2)  (van Leer 1977, monotonised central;
+#:             FiPy's VanLeerConvectionTerm at vanishing Courant number)
+#: each zero where a b <= 0 and at most 2|a|, so a face value lies between its upwind
+#: and downwind cell values (the TVD region of Sweby 1984).
+CONVECTION_SCHEMES = ("upwind", "van_leer", "minmod", "mc")
+
+
+def limited_slope(scheme: str, downwind: np.ndarray, upwind: np.ndarray) -> np.ndarray:
+    """The limited increment L(a, b) of ``scheme`` for the differences a = ``downwind``
+    (phi_D - phi_U) and b = ``upwind`` (phi_U - phi_UU); the face value is
+    phi_U + L / 2. Zero at extrema (a b <= 0)."""
+    a, b = downwind, upwind
+    same_sign = a * b > 0.0
+    if scheme == "van_leer":
+        total = np.where(same_sign, a + b, 1.0)
+        return np.where(same_sign, 2.0 * a * b / total, 0.0)
+    magnitude = {"minmod": lambda: np.minimum(np.abs(a), np.abs(b)),
+                 "mc": lambda: np.minimum(np.minimum(2.0 * np.abs(a), 2.0 * np.abs(b)),
+                                          0.5 * (np.abs(a) + np.abs(b)))}.get(scheme)
+    if magnitude is None:
+        raise ValueError(f"unknown convection scheme {scheme!r} (one of {CONVECTION_SCHEMES})")
+    return np.where(same_sign, np.sign(a) * magnitude(), 0.0)
+
+
+def _limited_rows(cell: np.ndarray, flux: np.ndarray, scheme: str) -> np.ndarray:
+    """Limited values on the interior faces between columns of ``cell`` (m, n), for
+    the signed interior-face fluxes ``flux`` (m, n - 1). Beyond the first and last
+    column the slope sees a zero-gradient ghost (the cell value), as FiPy's cell
+    gradient of an unconstrained ``old`` variable does: the face next to a boundary
+    cell that is upwind is then first order."""
+    padded = np.concatenate([cell[:, :1], cell, cell[:, -1:]], axis=1)
+    left, right = padded[:, 1:-2], padded[:, 2:-1]          # the face's two cells
+    left_far, right_far = padded[:, :-3], padded[:, 3:]     # one further out each way
+    positive = flux >= 0.0
+    upwind = np.where(positive, left, right)
+    downwind = np.where(positive, right, left)
+    far = np.where(positive, left_far, right_far)
+    return upwind + 0.5 * limited_slope(scheme, downwind - upwind, upwind - far)
+
+
+def x_convected(cell: np.ndarray, x_flux: np.ndarray, scheme: str) -> np.ndarray:
+    """Convected cell values on interior x-faces by ``scheme`` (zero on the walls,
+    which carry no flux); "upwind" is :func:`x_upwind` exactly."""
+    if scheme == "upwind":
+        return x_upwind(cell, x_flux)
+    faces = np.zeros((cell.shape[0], cell.shape[1] + 1))
+    faces[:, 1:-1] = _limited_rows(cell, x_flux[:, 1:-1], scheme)
+    return faces
+
+
+def z_convected(cell: np.ndarray, z_flux: np.ndarray, scheme: str, inlet_value: float) -> np.ndarray:
+    """Convected cell values on z-faces by ``scheme``: ``inlet_value`` at the inlet,
+    the cell value at the outlet (free outflow); "upwind" is :func:`z_upwind` exactly."""
+    if scheme == "upwind":
+        return z_upwind(cell, z_flux, inlet_value)
+    faces = np.empty((cell.shape[0] + 1, cell.shape[1]))
+    faces[1:-1] = _limited_rows(cell.T, z_flux[1:-1].T, scheme).T
+    faces[0] = inlet_value
+    faces[-1] = cell[-1]
+    return faces

@@ -2,7 +2,7 @@
 
 Every equation the solver sweeps has the finite-volume form (per unit cell volume)
 
-    a_P phi + div_h(F phi)_upwind - div_h(G grad phi) = b
+    a_P phi + div_h(F phi_f) - div_h(G grad phi) = b
 
 on the structured grid of :mod:`cfd.faces`: ``diagonal`` a_P and ``source`` b are cell
 arrays; ``flux_x``/``flux_z`` the convective face fluxes F (zero on exterior faces,
@@ -11,19 +11,26 @@ the diffusion coefficients G on every face; ``dirichlet`` the exterior faces tha
 phi, where the diffusive flux is G (phi_b - phi_P) / (h/2). Exterior faces not listed
 carry no diffusive flux.
 
+The face value phi_f of the convected quantity follows the backend's ``convection``
+scheme (:data:`cfd.faces.CONVECTION_SCHEMES`). Upwind is implicit. A limited
+second-order scheme is a deferred correction (Khosla and Rubin 1974): implicit upwind
+plus the explicit difference ``-div_h(F (phi_f - phi_upwind))`` evaluated at the
+iterate the solve starts from, so the matrix stays an M-matrix and the correction
+vanishes into the scheme as the solver's sweeps converge.
+
 :class:`FipyBackend` builds this once as FiPy terms (``ImplicitSourceTerm`` +
-``UpwindConvectionTerm`` == ``DiffusionTerm`` + source, coefficients as FiPy variables
+``UpwindConvectionTerm`` [+ the explicit limited correction, FiPy's
+``VanLeerConvectionTerm`` machinery, on the old value] == ``DiffusionTerm`` + source, coefficients as FiPy variables
 whose values are reset each sweep) and solves with FiPy. :class:`DirectBackend`
 assembles the same five-point matrix with numpy in a few milliseconds and factorises it
 with SuperLU; the tests check that both give the same solution to round-off. The
 direct backend exists because FiPy's Python-level assembly costs about twice the
-linear solve on these grids (issue 2, item 5).
+linear solve on these grids.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,44 +51,33 @@ REUSE_ITERATIONS = 8
 ORDERING = "MMD_AT_PLUS_A"
 
 
-#: The thread-count setters of the OpenBLAS builds numpy and scipy bundle.
-_OPENBLAS_SETTERS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
-                     ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
-                     ("openblas_set_num_threads", "openblas_get_num_threads"))
-
-
 @contextlib.contextmanager
 def single_threaded_blas():
-    """Run the block with every loaded OpenBLAS on one thread, then restore it.
+    """Run the block with every loaded BLAS (OpenBLAS, MKL, BLIS) on one thread, then
+    restore it, through threadpoolctl.
 
     SuperLU's triangular solves and BiCGSTAB's dot products call BLAS on vectors of
     44 800 entries; multi-threaded OpenBLAS on a machine whose cores are busy with
     other jobs made a full-grid sweep 6x slower (1.56 s against 0.26 s, measured),
-    and one thread also fixes the summation order. Does nothing where no OpenBLAS is
-    loaded or /proc is absent (not Linux).
+    and one thread also fixes the summation order.
     """
-    restore = []
-    try:
-        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
-            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
-    except OSError:
-        paths = []
-    for path in paths:
-        try:
-            library = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for setter, getter in _OPENBLAS_SETTERS:
-            if hasattr(library, setter) and hasattr(library, getter):
-                previous = getattr(library, getter)()
-                getattr(library, setter)(1)
-                restore.append((getattr(library, setter), previous))
-                break
-    try:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
         yield
-    finally:
-        for setter, previous in restore:
-            setter(previous)
+
+
+def convection_correction(equation: "Equation", guess: np.ndarray, scheme: str,
+                          dx: float, dz: float) -> np.ndarray:
+    """The deferred correction -div_h(F (phi_f - phi_upwind)) at ``guess`` (per
+    volume, the units of the source): zero for "upwind", and zero on exterior faces,
+    whose fluxes the solver adds itself."""
+    if scheme == "upwind":
+        return np.zeros_like(guess)
+    flux_x, flux_z = equation.flux_x, equation.flux_z
+    excess_x = fc.x_convected(guess, flux_x, scheme) - fc.x_upwind(guess, flux_x)
+    excess_z = fc.z_convected(guess, flux_z, scheme, 0.0) - fc.z_upwind(guess, flux_z, 0.0)
+    return -fc.divergence(fc.interior_x(flux_x) * excess_x, fc.interior_z(flux_z) * excess_z, dx, dz)
 
 
 @dataclass(frozen=True)
@@ -110,9 +106,11 @@ class DirectBackend:
 
     name = "direct"
 
-    def __init__(self, nx: int, nz: int, dx: float, dz: float, dirichlet: dict[str, Dirichlet]):
+    def __init__(self, nx: int, nz: int, dx: float, dz: float, dirichlet: dict[str, Dirichlet],
+                 convection: str = "upwind"):
         self.nx, self.nz, self.dx, self.dz = nx, nz, dx, dz
         self.dirichlet = dirichlet
+        self.convection = convection
         ids = np.arange(nx * nz).reshape(nz, nx)
         self._ids = ids
         # neighbour pairs: x-direction (L, R) interior faces, z-direction (S, N)
@@ -129,6 +127,8 @@ class DirectBackend:
         REUSE_ITERATIONS (the matrices change little from sweep to sweep and step to
         step), else a fresh SuperLU factorisation and a direct solve."""
         matrix, rhs = self.assemble(name, equation)
+        if self.convection != "upwind":
+            rhs = rhs + convection_correction(equation, guess, self.convection, self.dx, self.dz).ravel()
         factors = self._factors.get(name)
         if factors is not None:
             preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve)
@@ -195,17 +195,18 @@ class FipyBackend:
 
     name = "fipy"
 
-    def __init__(self, mesh, nx: int, nz: int, dirichlet: dict[str, Dirichlet], names, conduction: dict[str, bool]):
-        from fipy import (CellVariable, DiffusionTerm, FaceVariable, ImplicitSourceTerm,
-                          UpwindConvectionTerm)
+    def __init__(self, mesh, nx: int, nz: int, dirichlet: dict[str, Dirichlet], names, conduction: dict[str, bool],
+                 convection: str = "upwind"):
+        from fipy import CellVariable, DiffusionTerm, FaceVariable, ImplicitSourceTerm, UpwindConvectionTerm
         from fipy.solvers.scipy import LinearLUSolver
 
         self.nx, self.nz = nx, nz
+        self.convection = convection
         self._solver = LinearLUSolver
         walls = mesh.facesLeft | mesh.facesRight
         self.var, self.coeff, self.equation = {}, {}, {}
         for name in names:
-            var = CellVariable(mesh=mesh, name=name, value=0.0)
+            var = CellVariable(mesh=mesh, name=name, value=0.0, hasOld=convection != "upwind")
             fixed = dirichlet.get(name, Dirichlet())
             if fixed.inlet is not None:
                 var.constrain(fixed.inlet, mesh.facesBottom)
@@ -219,6 +220,10 @@ class FipyBackend:
             }
             lhs = (ImplicitSourceTerm(coeff=coeff["diagonal"], var=var)
                    + UpwindConvectionTerm(coeff=coeff["flux"], var=var))
+            if convection != "upwind":
+                # deferred correction on var.old (the sweep's guess): the limited
+                # face values minus the upwind ones, both explicit
+                lhs = lhs + limited_correction_term(convection, coeff["flux"], var)
             rhs = coeff["source"]
             if conduction.get(name, True):
                 rhs = DiffusionTerm(coeff=coeff["gamma"], var=var) + rhs
@@ -233,10 +238,55 @@ class FipyBackend:
             coeff["gamma"].setValue(fc.to_fipy_faces(equation.gamma_z, equation.gamma_x))
         var = self.var[name]
         var.setValue(guess.ravel())
+        explicit = {}
+        if self.convection != "upwind":
+            var.updateOld()
+            # FiPy's explicit MUSCL scales the slope by (1 - Courant number): a
+            # vanishing dt leaves the steady spatial reconstruction, the direct
+            # backend's; no other term here uses dt
+            explicit["dt"] = VANISHING_DT
         with np.errstate(invalid="ignore", divide="ignore"):
             # FiPy forms a Peclet number convection/diffusion on every face; on the
             # exterior faces both are zero (0/0), which it then ignores.
-            self.equation[name].solve(var=var, solver=self._solver())
+            self.equation[name].solve(var=var, solver=self._solver(tolerance=FIPY_TOLERANCE), **explicit)
         return np.array(var.value).reshape(self.nz, self.nx)
 
 
+
+
+#: Residual tolerance of FiPy's LU solver, relative to the right-hand side. FiPy's
+#: default (1e-5) skips the solve when the guess already meets it, and a sweep's guess
+#: often does: the deferred correction then stays unapplied (seen as a 1e-4 relative
+#: gap to the direct backend on the first steps of pipe_tiny).
+FIPY_TOLERANCE = 1e-13
+
+#: The dt handed to FiPy's explicit convection terms (s): small enough that the Courant
+#: factor (V - |F A| dt) / A of its MUSCL face values is V / A to round-off.
+VANISHING_DT = 1e-300
+
+
+def limited_correction_term(scheme: str, coeff, var):
+    """FiPy's explicit MUSCL convection (``VanLeerConvectionTerm``) of the limited
+    face values minus the upwind ones, for the deferred correction. Its limiter is
+    the monotonised central one ("mc"); for "van_leer" and "minmod" only the limiter
+    is replaced. One term rather than ``VanLeer - ExplicitUpwind``: FiPy negates a
+    term by negating its coefficient, which flips that term's upwind direction."""
+    from fipy import ExplicitUpwindConvectionTerm, VanLeerConvectionTerm
+
+    if scheme not in fc.CONVECTION_SCHEMES or scheme == "upwind":
+        raise ValueError(f"no limited FiPy term for convection scheme {scheme!r}")
+
+    class LimitedCorrectionTerm(VanLeerConvectionTerm):
+        def _getGradient(self, normalGradient, gradUpwind):
+            if scheme == "mc":
+                return VanLeerConvectionTerm._getGradient(self, normalGradient, gradUpwind)
+            # FiPy's convention: gradUpwind = (phi_D - phi_U)/h across the face, and
+            # the upstream difference is 2 (cell gradient) - gradUpwind
+            return fc.limited_slope(scheme, np.asarray(gradUpwind), np.asarray(2 * normalGradient - gradUpwind))
+
+        def _getOldAdjacentValues(self, oldArray, id1, id2, dt):
+            limited = VanLeerConvectionTerm._getOldAdjacentValues(self, oldArray, id1, id2, dt)
+            upwind = ExplicitUpwindConvectionTerm._getOldAdjacentValues(self, oldArray, id1, id2, dt)
+            return limited[0] - upwind[0], limited[1] - upwind[1]
+
+    return LimitedCorrectionTerm(coeff=coeff, var=var)

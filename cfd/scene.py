@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from cfd.errors import BadInput
+from cfd.faces import CONVECTION_SCHEMES
 
 SCENE_PACKAGE = "cfd.scenes"
 
@@ -100,7 +101,9 @@ class SolverSettings:
     ``dt_initial``/``dt_min``/``dt_max`` bound the adaptive step (s), ``tolerance`` is
     the relative sweep-to-sweep change at which a step counts as converged,
     ``max_sweeps`` the sweeps allowed before a step is cut and retried,
-    ``checkpoint_seconds`` the wall time between checkpoints.
+    ``checkpoint_seconds`` the wall time between checkpoints, ``convection`` the
+    face-value rule of every convected quantity (:data:`cfd.faces.CONVECTION_SCHEMES`:
+    "upwind", first order, or the limited second-order "van_leer", "minmod", "mc").
     """
 
     dt_initial: float = 1e-3
@@ -109,6 +112,7 @@ class SolverSettings:
     tolerance: float = 1e-4
     max_sweeps: int = 8
     checkpoint_seconds: float = 120.0
+    convection: str = "upwind"
 
 
 @dataclass(frozen=True)
@@ -357,6 +361,8 @@ def _validate(scene: Scene, origin: str) -> None:
         fail("time", f"averaging window [{window.average_start}, {window.average_end}] must lie "
                      f"inside the run [0, {window.end}] and have positive length")
     solver = scene.solver
+    if solver.convection not in CONVECTION_SCHEMES:
+        fail("solver.convection", f"must be one of {list(CONVECTION_SCHEMES)}, got {solver.convection!r}")
     if not solver.dt_min <= solver.dt_initial <= solver.dt_max:
         fail("solver.dt_initial", f"must lie in [dt_min, dt_max] = [{solver.dt_min}, {solver.dt_max}], "
                                   f"got {solver.dt_initial}")

@@ -14,7 +14,12 @@ closure taken from :mod:`cfd.closures`. Only the terms the scene's
 :class:`cfd.scene.Effects` switch on are assembled; :func:`assembled_terms` lists them.
 
 Discretisation. Finite volumes on a FiPy ``Grid2D`` (cell-centred, collocated),
-first-order upwind convection, implicit (backward Euler) in time. Each sweep solves
+implicit (backward Euler) in time. Convection of every unknown (eps_s in the mass
+equation, both momenta, Theta_s) follows ``scene.solver.convection``: first-order
+upwind, or a bounded second-order MUSCL face value with a TVD limiter
+(:data:`cfd.faces.CONVECTION_SCHEMES`), applied as a deferred correction that the
+sweeps converge (:mod:`cfd.linear`); the mass fluxes that carry momentum and energy
+use the same eps_s face values. Each sweep solves
 four linear equations of one form (:mod:`cfd.linear`): either built once as FiPy
 terms whose coefficient variables are reset every sweep (``backend="fipy"``), or the
 same five-point matrices assembled in numpy and solved by SuperLU, reusing the LU
@@ -277,6 +282,7 @@ class KTGFSolver:
 
         self.scene = scene
         self.terms = assembled_terms(scene)
+        self.convection = scene.solver.convection
         nx, nz = scene.grid.nx, scene.grid.nz
         self.nx, self.nz, self.dx, self.dz = nx, nz, scene.dx, scene.dz
         self.rho = scene.material.particle_density
@@ -290,10 +296,11 @@ class KTGFSolver:
             "theta_s": Dirichlet(inlet=inlet.theta_s),
         }
         if backend == "direct":
-            self.backend = DirectBackend(nx, nz, self.dx, self.dz, dirichlet)
+            self.backend = DirectBackend(nx, nz, self.dx, self.dz, dirichlet, convection=self.convection)
         elif backend == "fipy":
             self.backend = FipyBackend(self.mesh, nx, nz, dirichlet, PRIMARY,
-                                       conduction={"theta_s": scene.effects.conduction})
+                                       conduction={"theta_s": scene.effects.conduction},
+                                       convection=self.convection)
         else:
             raise ValueError(f"unknown backend {backend!r} (direct or fipy)")
         speed = max(abs(inlet.u_z), abs(inlet.u_x))
@@ -334,11 +341,12 @@ class KTGFSolver:
         return ux_f, uz_f
 
     def mass_fluxes(self, eps, ux_f, uz_f):
-        """rho eps u on every face (upwind eps): zero on the walls, the inlet flux at
+        """rho eps u on every face, eps by the scene's convection scheme (the face
+        values the mass equation converges to): zero on the walls, the inlet flux at
         z = 0 and the outflow with the cell value at z = H."""
         rho, inlet = self.rho, self.scene.inlet
-        flux_x = rho * ux_f * fc.x_upwind(eps, ux_f)
-        flux_z = rho * uz_f * fc.z_upwind(eps, uz_f, inlet.eps_s)
+        flux_x = rho * ux_f * fc.x_convected(eps, ux_f, self.convection)
+        flux_z = rho * uz_f * fc.z_convected(eps, uz_f, self.convection, inlet.eps_s)
         flux_x[:, 0] = flux_x[:, -1] = 0.0
         flux_z[0] = rho * inlet.eps_s * inlet.u_z
         return flux_x, flux_z

@@ -47,3 +47,16 @@ def test_reused_factors_solve_to_round_off():
     backend.forget()
     fresh = backend.solve("phi", changed, np.zeros((nz, nx)))
     np.testing.assert_allclose(reused, fresh, rtol=1e-10)
+
+
+def test_the_solver_runs_blas_on_one_thread_and_restores_it():
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from cfd.linear import single_threaded_blas
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+        assert before and max(before) == min(before)
+        with single_threaded_blas():
+            assert {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"} == {1}
+        assert [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"] == before
