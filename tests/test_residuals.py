@@ -168,33 +168,28 @@ def _reference(name: str = "pipe") -> Path:
 
 
 def developed_region_balance(path: Path) -> dict[str, dict[str, float]]:
-    """RMS over the developed region (z > 0.15 m, two cells off the walls and the outlet)
-    of each residual, of its largest term, and for momentum of the residual with the
-    paper's printed sign of div(tau). The momentum and energy residuals are taken in
-    the non-conservative form (minus u e_m, minus 3/2 Theta e_m), so that the part of the
-    finite-difference mass imbalance they inherit is not counted twice."""
+    """RMS over the developed region (:mod:`pinn.consistency`: z > 0.15 m, two cells
+    off the walls and the outlet) of each residual, of its largest term, and for
+    momentum of the residual with the paper's printed sign of div(tau)."""
+    from pinn.consistency import developed_region, equation_balance
     from pipeline import io
 
     reference = io.read_field(path)
     scene = load_scene(reference.attrs.get("scene", "pipe"))
     x, z = reference["x"].values, reference["z"].values
-    fields = {name: reference[name].values for name in Fields._fields}
-    balance = finite_difference_residuals(x, z, fields, scene, terms=True)
-    dx, dz = x[1] - x[0], z[1] - z[0]
-    region = ((z > 0.15) & (z < z[-1] - 1.5 * dz))[:, None] & (np.abs(x) < x[-1] - 1.5 * dx)[None, :]
+    balance = equation_balance(x, z, {name: reference[name].values for name in Fields._fields}, scene)
+    region = developed_region(x, z, 0.15)
 
     def rms(values):
         return float(np.sqrt(np.mean(values[region] ** 2)))
 
-    mass = sum(balance["mass"].values())
-    carried = {"mass": 0.0, "momentum_x": fields["u_x"] * mass, "momentum_z": fields["u_z"] * mass,
-               "energy": 1.5 * fields["theta_s"] * mass}
     result = {}
     for equation, terms in balance.items():
-        entry = {"residual": rms(sum(terms.values()) - carried[equation]),
-                 "largest_term": max(rms(term) for term in terms.values())}
+        residual = sum(terms.values())
+        entry = {"residual": rms(residual),
+                 "largest_term": max(rms(term) for name, term in terms.items() if name != "carried_mass_imbalance")}
         if equation.startswith("momentum"):
-            entry["paper_sign"] = rms(sum(terms.values()) - 2.0 * terms["stress"] - carried[equation])
+            entry["paper_sign"] = rms(residual - 2.0 * terms["stress"])
         result[equation] = entry
     return result
 
@@ -204,8 +199,9 @@ def test_cfd_reference_satisfies_the_pinn_residual_in_the_developed_region():
     """The PINN's residual code on the CFD reference (finite-difference jets): small
     against the size of its terms, and the corrected sign of div(tau) fits the CFD
     field far better than the paper's printed one (a sign or closure mismatch between
-    the two stages would show here). Measured on pipe.nc (80 x 560): residual / largest
-    term 0.11 (mass), 0.13 (x), 0.09 (z), 0.07 (energy); the paper's sign 3x (x) and 6x (z) worse."""
+    the two stages would show here). Measured on pipe.nc (80 x 560, van Leer): residual /
+    largest term 0.049 (mass), 0.115 (x), 0.054 (z), 0.060 (energy); the upwind reference
+    it replaced gave 0.11, 0.13, 0.09, 0.07. The paper's sign fits 4x (x) and 12x (z) worse."""
     balance = developed_region_balance(_reference())
     for equation, entry in balance.items():
         assert entry["residual"] < 0.2 * entry["largest_term"], (equation, entry)

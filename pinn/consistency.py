@@ -1,0 +1,101 @@
+"""How well a gridded field satisfies a scene's steady KTGF equations.
+
+The residual is the one the PINN is trained on (:func:`pinn.residuals.steady_residuals`,
+SPEC section 1 with the corrected sign), evaluated with finite-difference jets on the
+field's own grid (second-order central differences, one-sided at the edges). For each
+equation the figure is
+
+    r = RMS(residual) / max_terms RMS(term)
+
+over a region: 0 for a field that solves the equations exactly, about 1 for one that
+ignores them. Where every term of an equation vanishes (a uniform flow, say), the
+round-off of the differences would make that ratio 0/0; terms are therefore measured
+against at least ROUND_OFF_FLOOR times the equation's characteristic scale (SPEC
+section 4, :func:`pinn.residuals.residual_scales`). Momentum and energy are taken in the non-conservative form (their
+residual minus u e_mass, resp. 3/2 Theta e_mass), so that the part of the
+finite-difference mass imbalance they inherit is not counted twice.
+
+Regions: ``developed``, the cells above ``developed_from_z`` and two cells or more off
+the walls and the outlet (the one-sided differences and the wall layer's unresolved
+curvature are left out), and ``whole``, every cell of the grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cfd.scene import Scene
+from pinn.residuals import EQUATIONS, finite_difference_residuals, residual_scales
+
+#: The paper's inlet-development section ends at z = 0.15 m of its 0.84 m channel
+#: (SPEC section 2); by default the developed region starts at that fraction of the
+#: field's height.
+DEVELOPED_FRACTION = 0.15 / 0.84
+
+PRIMARY_FIELDS = ("u_x", "u_z", "eps_s", "theta_s")
+
+#: Fraction of an equation's characteristic scale below which its terms count as zero
+#: (finite differences of a uniform field on a grid with round-off in its
+#: coordinates leave about 1e-15 of the scale).
+ROUND_OFF_FLOOR = 1e-9
+
+
+def equation_balance(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene
+                     ) -> dict[str, dict[str, np.ndarray]]:
+    """Per equation, its terms on the grid (arrays (len(z), len(x))), the momentum and
+    energy ones with the carried mass imbalance taken out (module docstring)."""
+    balance = finite_difference_residuals(x, z, {name: fields[name] for name in PRIMARY_FIELDS}, scene,
+                                          terms=True)
+    mass = sum(balance["mass"].values())
+    carried = {"mass": None, "momentum_x": fields["u_x"] * mass, "momentum_z": fields["u_z"] * mass,
+               "energy": 1.5 * fields["theta_s"] * mass}
+    for equation, share in carried.items():
+        if share is not None:
+            balance[equation]["carried_mass_imbalance"] = -share
+    return balance
+
+
+def developed_region(x: np.ndarray, z: np.ndarray, developed_from_z: float) -> np.ndarray:
+    """Mask (len(z), len(x)) of the developed region (module docstring)."""
+    dx, dz = x[1] - x[0], z[1] - z[0]
+    rows = (z > developed_from_z) & (z < z[-1] - 1.5 * dz)
+    columns = (x > x[0] + 1.5 * dx) & (x < x[-1] - 1.5 * dx)
+    return rows[:, None] & columns[None, :]
+
+
+def relative_residuals(balance: dict[str, dict[str, np.ndarray]], region: np.ndarray,
+                       scales: dict[str, float]) -> dict[str, float]:
+    """RMS residual over ``region`` relative to the RMS of the largest term (at least
+    ROUND_OFF_FLOOR ``scales[equation]``), per equation."""
+    if not np.any(region):
+        raise ValueError("the region holds no cell")
+
+    def rms(values):
+        return float(np.sqrt(np.mean(np.asarray(values)[region] ** 2)))
+
+    result = {}
+    for equation in EQUATIONS:
+        terms = balance[equation]
+        physical = [rms(term) for name, term in terms.items() if name != "carried_mass_imbalance"]
+        largest = max(max(physical), ROUND_OFF_FLOOR * scales[equation])
+        result[equation] = rms(sum(terms.values())) / largest
+    return result
+
+
+def field_consistency(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,
+                      developed_from_z: float | None = None) -> dict:
+    """The SPEC section 7 ``check --residual`` figures of a gridded field:
+    ``{"developed": {equation: r}, "whole": {equation: r}, "developed_from_z": z0}``.
+    ``developed_from_z`` defaults to DEVELOPED_FRACTION of the field's height (z of
+    the last cell face, assuming uniform cells)."""
+    if developed_from_z is None:
+        top = float(z[-1] + 0.5 * (z[-1] - z[-2]))
+        developed_from_z = DEVELOPED_FRACTION * top
+    balance = equation_balance(x, z, fields, scene)
+    everywhere = np.ones((len(z), len(x)), dtype=bool)
+    scales = residual_scales(scene)
+    return {
+        "developed": relative_residuals(balance, developed_region(x, z, developed_from_z), scales),
+        "whole": relative_residuals(balance, everywhere, scales),
+        "developed_from_z": float(developed_from_z),
+    }
