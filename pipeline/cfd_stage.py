@@ -9,6 +9,7 @@ balance, symmetry about x = 0 and steadiness over the averaging window.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -92,20 +93,32 @@ def load_checkpoint(scene: Scene, path: Path) -> solver.SolverState:
 # --------------------------------------------------------------------------- the stage
 
 class _ProgressBar:
-    """tqdm over simulated time: t, dt, sweeps, the last sweep change, an ETA."""
+    """Progress over simulated time: t, dt, sweeps, the last sweep change, an ETA; a
+    tqdm bar on a terminal, a line every 30 s in a log (:mod:`pipeline.progress`)."""
 
     def __init__(self, scene: Scene, start: float, enabled: bool):
-        self.enabled = enabled
-        self.bar = None
-        if enabled:
+        from pipeline.progress import LogLines, on_terminal
+
+        self.bar = self.lines = None
+        self.end, self.start = scene.time.end, start
+        if enabled and on_terminal():
             from tqdm import tqdm
 
             self.bar = tqdm(total=scene.time.end, initial=start, unit="s(sim)", desc=f"cfd {scene.name}",
                             bar_format="{l_bar}{bar}| {n:.3f}/{total:.1f} s [{elapsed}<{remaining}] {postfix}",
                             file=sys.stderr, dynamic_ncols=True)
+        elif enabled:
+            self.lines = LogLines(f"cfd {scene.name}")
         self.position = start
 
     def __call__(self, info: dict) -> None:
+        if self.lines is not None and "rejected" not in info:
+            from pipeline.progress import eta_text
+
+            self.lines.maybe(lambda: (
+                f"t = {info['t']:.4f} / {self.end:g} s, dt = {info['dt']:.2e} s, step {info['step']}, "
+                f"sweeps {info['sweeps']}, change {info['change']:.1e}, ETA "
+                f"{eta_text(info['t'] - self.start, self.end - self.start, self.lines.elapsed())}"))
         if self.bar is None:
             return
         if "rejected" in info:
@@ -189,6 +202,7 @@ def reference_dataset(scene: Scene, result: solver.SolverResult):
         "fipy_version": fipy.__version__,
         "project_version": io.project_version(),
         "assembled_terms": ", ".join(result.terms),
+        "convection_scheme": scene.solver.convection,
         "averaging_window_start_s": window.average_start,
         "averaging_window_end_s": window.average_end,
         "averaging_samples": result.samples,
@@ -260,28 +274,33 @@ def main(args) -> int:
 
 
 def bench_main(args) -> int:
-    """Seconds per step and total wall time of the small scenes (full 10 s runs, no
-    file written), and the recorded figure of any committed reference."""
-    print(f"{'scene':<14} {'grid':>8} {'steps':>6} {'sweeps':>7} {'wall_s':>9} {'s/step':>8} {'s/sweep':>8}")
+    """Seconds per step, sweeps per step and total wall time of the small scenes with
+    each convection scheme (upwind and the scene's own second-order one; full 10 s
+    runs, no file written), and the recorded figure of the committed reference."""
+    print(f"{'scene':<14} {'grid':>8} {'convection':>10} {'steps':>6} {'sweeps':>7} {'sweeps/step':>11} "
+          f"{'wall_s':>9} {'s/step':>8}")
+
+    def line(name, scene, convection, steps, sweeps, wall, note=""):
+        steps, sweeps = max(steps, 1), max(sweeps, 1)
+        print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {convection:>10} {steps:>6} {sweeps:>7} "
+              f"{sweeps / steps:>11.2f} {wall:>9.1f} {wall / steps:>8.3f}{note}", flush=True)
+
     for name in BENCH_SCENES:
         scene = load_scene(name)
-        started = time.perf_counter()
-        result = solver.run(scene)
-        wall = time.perf_counter() - started
-        steps = result.state.step
-        sweeps = int(result.state.counters["sweeps_total"])
-        print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {sweeps:>7} {wall:>9.1f} "
-              f"{wall / steps:>8.3f} {wall / sweeps:>8.4f}", flush=True)
+        for convection in dict.fromkeys(("upwind", scene.solver.convection)):
+            variant = dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, convection=convection))
+            started = time.perf_counter()
+            result = solver.run(variant)
+            wall = time.perf_counter() - started
+            line(name, variant, convection, result.state.step, int(result.state.counters["sweeps_total"]), wall)
     for name in ("pipe",):
         scene = load_scene(name)
         path = reference_path(scene, getattr(args, "out", Path("results")))
         if path.is_file():
             attrs = io.open_dataset(path).attrs
-            steps = int(attrs.get("steps", 0)) or 1
-            sweeps = int(attrs.get("sweeps_total", 0)) or 1
-            wall = float(attrs.get("wall_time_s", float("nan")))
-            print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {steps:>6} {sweeps:>7} {wall:>9.1f} "
-                  f"{wall / steps:>8.3f} {wall / sweeps:>8.4f}  (recorded in {path})")
+            line(name, scene, str(attrs.get("convection_scheme", "upwind")), int(attrs.get("steps", 0)),
+                 int(attrs.get("sweeps_total", 0)), float(attrs.get("wall_time_s", float("nan"))),
+                 f"  (recorded in {path})")
     return 0
 
 

@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     def common(stage: argparse.ArgumentParser) -> None:
         stage.add_argument("--scene", default="pipe", help="built-in scene name or TOML path (default: pipe)")
         stage.add_argument("--out", type=Path, default=RESULTS, help="results directory (default: results)")
+        stage.add_argument("--quiet", action="store_true",
+                           help="no progress (a bar on a terminal, a line every 30 s in a log otherwise)")
 
     cfd = stages.add_parser("cfd", help="CFD reference -> results/reference/<scene>.nc")
     common(cfd)
@@ -94,7 +96,15 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--var", action="append", default=[], metavar="NAME=SOURCE",
                        help="map a quantity to the file's name, e.g. eps_s=EP_S, eps_s=1-EP_G, "
                             "u_z=U.particles[1], z=y")
-    check.add_argument("--scene", default="pipe", help="scene whose material checks eps_s < eps_max (default: pipe)")
+    check.add_argument("--scene", default=None,
+                       help="scene whose material checks eps_s < eps_max and whose equations --residual "
+                            "uses (default: the scene the file records, else pipe)")
+    check.add_argument("--residual", action="store_true",
+                       help="how well the field satisfies the scene's steady KTGF equations")
+    check.add_argument("--developed-from", type=float, default=None, metavar="Z",
+                       help="with --residual: height (m) where the developed region starts "
+                            "(default: 0.15/0.84 of the field's height)")
+    check.add_argument("--json", action="store_true", help="with --residual: one JSON line")
 
     study = commands.add_parser("study", help="sparsity or cost studies -> results/studies/")
     study.add_argument("kind", choices=("sparsity", "cost"))
@@ -102,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--workers", type=int, default=1, help="local worker processes (default: 1)")
     study.add_argument("--scene", default="pipe")
     study.add_argument("--out", type=Path, default=RESULTS)
+    study.add_argument("--cfd", action="store_true",
+                       help="cost: the CFD grid x convection-scheme ladder instead of the PINN budgets")
+    study.add_argument("--grids", help="with --cfd: NXxNZ,... each refining the one before by 2 "
+                                       "(default: 20x140,40x280,80x560,160x1120)")
+    study.add_argument("--schemes", help="with --cfd: convection schemes (default: upwind,van_leer)")
+    study.add_argument("--tabulate-only", action="store_true",
+                       help="with --cfd: tabulate the rungs already run, run none")
     reference(study)
     training(study)
 
@@ -133,6 +150,10 @@ def dispatch(args: argparse.Namespace) -> int:
         from pipeline import cfd_stage
 
         return cfd_stage.bench_main(args)
+    if args.command == "study":
+        from pipeline import studies
+
+        return studies.main(args)
     from pipeline import stages
 
     return stages.main(args)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cfd.errors import BadInput
-from cfd.scene import Scene, load_scene
+from cfd.scene import Scene, load_scene, parse_scene
 from pipeline import io
 
 #: Key written into every output this module makes, and read back to decide skipping.
@@ -330,11 +330,13 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
 
 def stage_score(case: Case) -> bool:
     """``scores.json`` (SPEC sections 5 and 7)."""
-    from pipeline.score import score
+    from pipeline.figures import read_history
+    from pipeline.score import score, time_to_paper
 
     _require(case.reference_path, "cfd")
     _require(case.reconstruction_path, "train")
-    key = io.settings_sha256(stage="score", reference=io.file_sha256(case.reference_path),
+    # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record
+    key = io.settings_sha256(stage="score", layout=2, reference=io.file_sha256(case.reference_path),
                              reconstruction=io.file_sha256(case.reconstruction_path))
     if _recorded_key(case.scores_path) == key:
         say(f"score     up to date   {case.scores_path}")
@@ -342,10 +344,11 @@ def stage_score(case: Case) -> bool:
     reconstruction = io.read_field(case.reconstruction_path)
     reference = io.read_field(case.reference_path)
     scores = score(reconstruction, reference, case.scene.material)
+    history = read_history(case.model_path)
+    scores["time_to_paper_s"] = time_to_paper(
+        history.get("monitor_wall_s"), {name: history.get(f"l2_{name}") for name in ("u_z", "eps_s", "theta_s")},
+        case.probes)
     if scores["wall_s"] is None or scores["iterations"] is None:
-        from pipeline.figures import read_history
-
-        history = read_history(case.model_path)
         if scores["wall_s"] is None and history.get("wall_s") is not None:
             scores["wall_s"] = float(history["wall_s"][-1])
         if scores["iterations"] is None and history.get("iteration") is not None:
@@ -463,15 +466,39 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
 # Commands.
 # ---------------------------------------------------------------------------------
 
-def _progress() -> bool:
-    return sys.stderr.isatty()
+def headline(case: Case) -> list[str]:
+    """The case's full-field L2 of u_z, eps_s, theta_s beside the paper's figures, and
+    where the report is: what ``run all`` ends with, run or up to date."""
+    from pipeline.score import PAPER_FULL_FIELD
+
+    if not case.scores_path.is_file():
+        return [f"report: {case.report_path}"]
+    full = json.loads(case.scores_path.read_text())["full_field"]
+    paper = PAPER_FULL_FIELD.get(case.probes, {})
+    lines = [f"full-field L2 relative error, {case.name}/{case.probes}:", f"  {'':<8} {'this run':>9} {'paper':>8}"]
+    for name in ("u_z", "eps_s", "theta_s"):
+        ours = "n/a" if full.get(name) is None else f"{full[name]:.2e}"
+        theirs = f"{paper[name]:.1e}" if name in paper else "n/a"
+        lines.append(f"  {name:<8} {ours:>9} {theirs:>8}")
+    lines.append(f"report: {case.report_path}")
+    return lines
+
+
+def _progress(args: argparse.Namespace | None = None) -> bool:
+    """Progress on unless ``--quiet``: a bar on a terminal, lines in a log."""
+    return not getattr(args, "quiet", False)
 
 
 def check_main(args: argparse.Namespace) -> int:
-    """``pipeline check FILE.nc [--var NAME=SOURCE ...]``: can this file be a reference?"""
-    scene = load_scene(getattr(args, "scene", "pipe"))
+    """``pipeline check FILE.nc [--var NAME=SOURCE ...] [--residual [--json]]``: can
+    this file be a reference, and how well does it satisfy the scene's equations?"""
     name_map = io.parse_name_map(args.var)
     raw = io.open_dataset(args.file)
+    scene = _check_scene(args, raw)
+    if getattr(args, "residual", False):
+        return _check_residual(args, scene, name_map)
+    if getattr(args, "json", False) or getattr(args, "developed_from", None) is not None:
+        raise BadInput("pipeline check: --json and --developed-from go with --residual")
     try:
         io.validate_field(raw, str(args.file), scene.material.eps_max)
         form = "already in the contract form (SPEC section 6)"
@@ -487,15 +514,49 @@ def check_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_scene(args: argparse.Namespace, raw) -> Scene:
+    """``--scene`` when given; else the scene a project file records; else ``pipe``."""
+    if getattr(args, "scene", None):
+        return load_scene(args.scene)
+    recorded = raw.attrs.get("scene_toml")
+    if isinstance(recorded, str) and recorded.strip():
+        return parse_scene(recorded, origin=f"{args.file} (its scene_toml attribute)",
+                           default_name=str(raw.attrs.get("scene", "scene")))
+    return load_scene("pipe")
+
+
+def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, str]) -> int:
+    """``check --residual``: the steady-KTGF consistency figures (SPEC section 7)."""
+    from pinn.consistency import field_consistency
+
+    normalised, _ = io.read_any_field(args.file, scene.material, name_map)
+    x, z = normalised[io.X].values, normalised[io.Z].values
+    if x.size < 5 or z.size < 5:
+        raise BadInput(f"{args.file}: a {x.size} x {z.size} grid is too small for the residual "
+                       f"(5 x 5 cells at least)")
+    fields = {name: normalised[name].values for name in ("u_x", "u_z", "eps_s", "theta_s")}
+    developed_from = args.developed_from
+    if developed_from is not None and not z[0] < developed_from < z[-1]:
+        raise BadInput(f"--developed-from {developed_from}: must lie inside the field's z range "
+                       f"({z[0]:.6g}, {z[-1]:.6g}) m")
+    figures = field_consistency(x, z, fields, scene, developed_from)
+    if args.json:
+        print(json.dumps(figures), flush=True)
+        return 0
+    say(f"{args.file}: steady-KTGF residual of scene {scene.name} (RMS residual / RMS of the "
+        f"equation's largest term)")
+    say(f"  {'equation':<12} {'developed':>10} {'whole':>10}")
+    for equation in figures["developed"]:
+        say(f"  {equation:<12} {figures['developed'][equation]:>10.3g} {figures['whole'][equation]:>10.3g}")
+    say(f"  developed region: z > {figures['developed_from_z']:.4g} m, two cells off the walls and the outlet")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
-    """Entry point of ``pipeline run cfd|sample|train|score|report|all``, ``check`` and
-    ``study`` (see :mod:`pipeline.cli` for the arguments)."""
+    """Entry point of ``pipeline run cfd|sample|train|score|report|all`` and ``check``
+    (see :mod:`pipeline.cli`, which dispatches ``study`` to :mod:`pipeline.studies`)."""
     if args.command == "check":
         return check_main(args)
-    if args.command == "study":
-        from pipeline import studies
-
-        return studies.main(args)
     if args.command != "run":
         raise BadInput(f"pipeline: unknown command {args.command!r}")
     case = case_from_args(args)
@@ -507,7 +568,7 @@ def main(args: argparse.Namespace) -> int:
         if not args.resume and path.is_file() and cfd_is_up_to_date(case.scene, path):
             say(f"cfd       up to date   {path}; nothing to do")
             return 0
-        run_cfd(case.scene, case.results, resume=args.resume, progress=_progress())
+        run_cfd(case.scene, case.results, resume=args.resume, progress=_progress(args))
         return 0
     if args.stage == "sample":
         if case.external_reference is not None:
@@ -517,7 +578,7 @@ def main(args: argparse.Namespace) -> int:
     if args.stage == "train":
         if case.external_reference is not None:
             stage_reference(case)
-        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress())
+        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args))
         return 0
     if args.stage == "score":
         stage_score(case)
@@ -529,12 +590,14 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.stage == "all":
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
-                       progress=_progress())
+                       progress=_progress(args))
         elapsed = time.perf_counter() - started
         if ran == 0:
             say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "
                 f"({elapsed:.1f} s)")
         else:
-            say(f"pipeline: {ran} stage(s) ran in {elapsed:.1f} s; report: {case.report_path}")
+            say(f"pipeline: {ran} stage(s) ran in {elapsed:.1f} s")
+        for line in headline(case):
+            say(line)
         return 0
     raise BadInput(f"pipeline run: unknown stage {args.stage!r}")
