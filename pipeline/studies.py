@@ -182,6 +182,12 @@ def cost(args: argparse.Namespace) -> int:
 def main(args: argparse.Namespace) -> int:
     if args.kind == "sparsity":
         return sparsity(args)
+    if args.kind == "cost" and getattr(args, "cfd", False):
+        from pipeline import cfd_cost
+
+        return cfd_cost.main(args)
+    if getattr(args, "cfd", False):
+        raise BadInput("pipeline study: --cfd goes with the cost study")
     if args.kind == "cost":
         return cost(args)
     raise BadInput(f"pipeline study: unknown study {args.kind!r}")

@@ -1,0 +1,58 @@
+"""``pipeline study cost --cfd``: the grid x convection-scheme ladder, its conservative
+averaging, the observed order and Richardson arithmetic, and a real one-grid ladder."""
+
+import numpy as np
+import pytest
+
+from cfd.errors import BadInput
+from cfd.scene import load_scene
+from pipeline import cfd_cost
+from pipeline.cli import main
+
+
+def test_conservative_averaging_keeps_the_mean_of_every_coarse_cell():
+    fine = np.arange(4 * 6, dtype=float).reshape(4, 6)
+    coarse = cfd_cost.coarsened(fine, 2)
+    assert coarse.shape == (2, 3)
+    assert coarse[0, 0] == np.mean([0, 1, 6, 7])
+    assert coarse.sum() * 4 == fine.sum()
+
+
+def test_observed_order_and_richardson_by_hand():
+    # errors 4e-2, 1e-2: differences shrink by 4, order 2
+    assert cfd_cost.observed_order(0.40, 0.44, 0.45) == pytest.approx(2.0)
+    assert cfd_cost.observed_order(0.40, 0.44, 0.43) is None   # not monotone: no order
+
+
+def test_grids_must_refine_by_two():
+    assert cfd_cost.parse_grids("40x280,20x140") == ((20, 140), (40, 280))
+    with pytest.raises(BadInput, match="refine the one before by 2"):
+        cfd_cost.parse_grids("20x140,80x560")
+    with pytest.raises(BadInput, match="not NXxNZ"):
+        cfd_cost.parse_grids("20by140")
+
+
+def test_a_rung_is_the_scene_on_another_grid_with_another_scheme():
+    scene = cfd_cost.rung_scene(load_scene("pipe"), 40, 280, "upwind")
+    assert (scene.grid.nx, scene.grid.nz, scene.solver.convection) == (40, 280, "upwind")
+    assert scene.name == "pipe_40x280_upwind"
+    assert scene.material == load_scene("pipe").material and scene.effects == load_scene("pipe").effects
+
+
+def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
+    """pipe_tiny's grid with both schemes (about 15 s): van Leer is its own truth (L2
+    0); upwind differs; a second call runs nothing."""
+    args = ["study", "cost", "--cfd", "--scene", "pipe_tiny", "--grids", "20x140", "--out", str(tmp_path)]
+    assert main(args) == 0
+    rows = (tmp_path / "studies" / "cost_cfd_pipe_tiny.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert header[:9] == ["nx", "nz", "convection", "wall_s", "steps", "sweeps", "l2_u_z", "l2_eps_s", "l2_theta_s"]
+    table = {row.split(",")[2]: dict(zip(header, row.split(","))) for row in rows[1:]}
+    assert set(table) == {"upwind", "van_leer"}
+    assert float(table["van_leer"]["l2_eps_s"]) == 0.0
+    assert float(table["upwind"]["l2_eps_s"]) > 1e-3
+    assert (tmp_path / "studies" / "cost_cfd_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
+    capsys.readouterr()
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("up to date") == 2 and " cfd " not in out
