@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable
@@ -344,6 +345,29 @@ def _all_finite(tensors) -> bool:
     return all(bool(torch.isfinite(t).all()) for t in tensors if t is not None)
 
 
+class ProgressLines:
+    """Training progress as a plain line on stderr every ``interval`` seconds (for a
+    log file, where a tqdm bar shows only at the end): step, loss, w_data, steps/s,
+    ETA."""
+
+    def __init__(self, label: str, total: int, start_step: int, interval: float = 30.0,
+                 clock: Callable[[], float] = time.perf_counter):
+        self.label, self.total, self.interval, self.clock = label, total, interval, clock
+        self.started = self.last = clock()
+        self.start_step = start_step
+
+    def maybe(self, step: int, log: dict, w_data: float) -> None:
+        now = self.clock()
+        if now - self.last < self.interval:
+            return
+        self.last = now
+        rate = (step - self.start_step) / max(now - self.started, 1e-9)
+        remaining = (self.total - step) / rate if rate > 0 else float("nan")
+        loss = log["loss"][-1] if log.get("loss") else float("nan")
+        print(f"{self.label}: step {step} / {self.total}, loss {loss:.3e}, w_data {w_data:.3f}, "
+              f"{rate:.1f} steps/s, ETA {remaining / 60:.1f} min", file=sys.stderr, flush=True)
+
+
 def train(
     model: GranularPINN,
     problem: TrainingProblem,
@@ -433,14 +457,15 @@ def train(
         record_monitor()
         last_monitor = time.perf_counter()
 
-    bar = None
-    if progress:
-        import sys
-
+    bar = lines = None
+    if progress and sys.stderr.isatty():
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=step, desc=f"train {budget.name}", unit="it", dynamic_ncols=True,
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
+                   mininterval=1.0)
+    elif progress:
+        # a log file (nohup, a batch job): a plain line every 30 s instead of a bar
+        lines = ProgressLines(f"train {budget.name}", total, step)
     def after_step(terms: dict, w_data: float, learning_rate: float) -> bool:
         """Log, monitor, checkpoint; True when the wall-time guard says stop."""
         nonlocal last_monitor
@@ -463,6 +488,8 @@ def train(
                 }, refresh=False)
         if bar is not None:
             bar.update(1)
+        if lines is not None:
+            lines.maybe(step, history["log"], w_data)
         if monitor is not None and time.perf_counter() - last_monitor >= budget.monitor_seconds:
             record_monitor()
             last_monitor = time.perf_counter()
