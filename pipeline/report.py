@@ -13,17 +13,12 @@ import subprocess
 from pathlib import Path
 
 from pipeline import io
+from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
 REPORT_VERSION = 3
 
-#: The paper's full-field L2 relative errors (SPEC section 5).
-PAPER_FULL_FIELD = {
-    "heights8": {"u_z": 1.1e-2, "eps_s": 1.6e-2, "theta_s": 3.7e-2},
-    "random640": {"u_z": 7.5e-3, "eps_s": 1.4e-2, "theta_s": 2.4e-2},
-    "heights2": {"u_z": 1.4e-1, "eps_s": 1.0e-1, "theta_s": 7.6e-1},
-}
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
     "heights8": {"u_z": (6.9e-3, 4.5e-3), "eps_s": (6.5e-3, 5.7e-3), "theta_s": (1.2e-2, 4.8e-3)},
@@ -66,14 +61,14 @@ def _commit() -> str:
         changed = subprocess.run(["git", "status", "--porcelain", "--", "cfd", "pinn", "pipeline"],
                                  capture_output=True, text=True, timeout=5, cwd=root).stdout.split("\n")
     except (OSError, subprocess.SubprocessError):
-        return f"unknown (code at {root})"
+        return "unknown (not a git checkout)"
     if not head:
-        return f"unknown (code at {root})"
+        return "unknown (not a git checkout)"
+    # a report names the commit, never a path of the machine that made it
     dirty = sorted(line[3:] for line in changed if line.strip() and line[3:].endswith(".py"))
-    where = f"code at `{root}`"
     if dirty:
-        return f"{head} ({where}, with uncommitted changes in {', '.join(dirty)})"
-    return f"{head} ({where})"
+        return f"{head}, with uncommitted changes in {', '.join(dirty)}"
+    return head
 
 
 def _seconds(value) -> str:

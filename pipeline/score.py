@@ -9,7 +9,6 @@ so that a score never depends on how a file stored them.
 
 from __future__ import annotations
 
-
 import numpy as np
 import xarray as xr
 
@@ -17,6 +16,33 @@ from cfd.errors import BadInput
 from cfd.scene import Material, parse_scene
 from pipeline import io
 from pipeline.sample import ANALYSIS_HEIGHTS, nearest_rows
+
+#: The paper's full-field L2 relative errors (SPEC section 5).
+PAPER_FULL_FIELD = {
+    "heights8": {"u_z": 1.1e-2, "eps_s": 1.6e-2, "theta_s": 3.7e-2},
+    "random640": {"u_z": 7.5e-3, "eps_s": 1.4e-2, "theta_s": 2.4e-2},
+    "heights2": {"u_z": 1.4e-1, "eps_s": 1.0e-1, "theta_s": 7.6e-1},
+}
+
+
+def time_to_paper(monitor_wall_s, l2_history: dict, probes: str) -> dict[str, float | None]:
+    """For each of u_z, eps_s, theta_s: the training wall time (s) at which the
+    full-field L2 first fell below the paper's figure for this probe case (SPEC
+    section 5), from the monitor record of ``model.h5``; None if it never did or the
+    paper gives no figure for the case. ``l2_history[q]`` is aligned with
+    ``monitor_wall_s``."""
+    paper = PAPER_FULL_FIELD.get(probes, {})
+    result: dict[str, float | None] = {}
+    for name in ("u_z", "eps_s", "theta_s"):
+        result[name] = None
+        values = l2_history.get(name)
+        if name not in paper or values is None or monitor_wall_s is None:
+            continue
+        below = np.flatnonzero(np.asarray(values) <= paper[name])
+        if below.size:
+            result[name] = float(np.asarray(monitor_wall_s)[below[0]])
+    return result
+
 
 
 def l2_relative_error(predicted, reference) -> float:

@@ -12,7 +12,7 @@ from cfd import closures
 from cfd.errors import BadInput
 from pipeline import io
 from pipeline.sample import ANALYSIS_HEIGHTS
-from pipeline.score import l2_relative_error, score
+from pipeline.score import l2_relative_error, score, time_to_paper
 
 
 @pytest.fixture(scope="module")
@@ -93,3 +93,21 @@ def test_grids_must_match(reference):
     other = synthetic_reference(x=reference.x.values[::2])
     with pytest.raises(BadInput, match="coordinate 'x' .* does not match"):
         score(other, reference)
+
+
+def test_time_to_paper_is_the_first_monitor_point_at_or_below_the_papers_figure():
+    """heights8: the paper's 1.1e-2 / 1.6e-2 / 3.7e-2 (SPEC section 5). u_z first
+    reaches it at the third monitor point (30 s), eps_s touches it exactly at 20 s and
+    then rises again (the first time counts), theta_s never does."""
+    wall = np.array([10.0, 20.0, 30.0, 40.0])
+    history = {"u_z": np.array([5e-2, 2e-2, 1.0e-2, 9e-3]),
+               "eps_s": np.array([3e-2, 1.6e-2, 1.7e-2, 1.5e-2]),
+               "theta_s": np.array([1.0, 0.5, 0.1, 0.05])}
+    assert time_to_paper(wall, history, "heights8") == {"u_z": 30.0, "eps_s": 20.0, "theta_s": None}
+
+
+def test_time_to_paper_is_null_without_a_paper_figure_or_a_record():
+    wall = np.array([10.0])
+    history = {"u_z": np.array([1e-9]), "eps_s": np.array([1e-9]), "theta_s": np.array([1e-9])}
+    assert time_to_paper(wall, history, "heights4") == {"u_z": None, "eps_s": None, "theta_s": None}
+    assert time_to_paper(None, {}, "heights8") == {"u_z": None, "eps_s": None, "theta_s": None}

@@ -56,7 +56,7 @@ def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
     assert (tmp_path / "results" / "reference" / "pipe_tiny.nc").is_file()
     assert (tmp_path / "results" / "pipe_tiny" / "report.md").is_file()
     scores = json.loads((run_dir / "scores.json").read_text())
-    assert set(scores) >= {"full_field", "heights", "wall_s", "iterations"}
+    assert set(scores) >= {"full_field", "heights", "wall_s", "iterations", "time_to_paper_s"}
     assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
 
     before = _mtimes(tmp_path)
@@ -66,6 +66,10 @@ def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
     assert code == 0
     assert time.perf_counter() - started < 2.0
     assert "everything is up to date" in text and "nothing to do" in text
+    # ... and still shows the headline scores beside the paper's, and where the report is
+    u_z = f"{scores['full_field']['u_z']:.2e}"
+    assert any(line.split()[:3] == ["u_z", u_z, "1.1e-02"] for line in text.splitlines()), text
+    assert f"report: {tmp_path / 'results' / 'pipe_tiny' / 'report.md'}" in text
     assert (fakes.cfd_calls, fakes.train_calls) == (1, 1)
     assert _mtimes(tmp_path) == before
     # their answers were remembered: no FiPy or torch import is needed to say so again
