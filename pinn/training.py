@@ -347,21 +347,22 @@ def _all_finite(tensors) -> bool:
 
 class ProgressLines:
     """Training progress as a plain line on stderr every ``interval`` seconds (for a
-    log file, where a tqdm bar shows only at the end): step, loss, w_data, steps/s,
-    ETA."""
+    log file, where a tqdm bar shows only at the end): step, loss, w_data, steps/s
+    over the last interval (the data warm-up runs several times faster than the
+    physics phase, so a rate since the start would promise too early an end), ETA."""
 
     def __init__(self, label: str, total: int, start_step: int, interval: float = 30.0,
                  clock: Callable[[], float] = time.perf_counter):
         self.label, self.total, self.interval, self.clock = label, total, interval, clock
-        self.started = self.last = clock()
-        self.start_step = start_step
+        self.last = clock()
+        self.last_step = start_step
 
     def maybe(self, step: int, log: dict, w_data: float) -> None:
         now = self.clock()
         if now - self.last < self.interval:
             return
-        self.last = now
-        rate = (step - self.start_step) / max(now - self.started, 1e-9)
+        rate = (step - self.last_step) / max(now - self.last, 1e-9)
+        self.last, self.last_step = now, step
         remaining = (self.total - step) / rate if rate > 0 else float("nan")
         loss = log["loss"][-1] if log.get("loss") else float("nan")
         print(f"{self.label}: step {step} / {self.total}, loss {loss:.3e}, w_data {w_data:.3f}, "

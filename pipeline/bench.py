@@ -124,8 +124,12 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
 
 
 def pinn_main(args) -> int:
-    """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64]``."""
+    """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64] [--threads N]``."""
+    from cfd.errors import BadInput
     from pipeline.train_stage import pick_threads
+
+    if getattr(args, "threads", None) is not None and args.threads < 1:
+        raise BadInput(f"--threads {args.threads}: must be at least 1")
 
     torch.set_num_threads(pick_threads(getattr(args, "threads", None)))
     compiled = os.environ.get("GRANULAR_PINN_BENCH_COMPILE", "1") != "0"

@@ -126,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("target", choices=("pinn", "cfd"))
     bench.add_argument("--points", type=int, default=4096)
     bench.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    bench.add_argument("--threads", type=int, default=None,
+                       help="pinn: torch threads (default: as training picks them)")
     return parser
 
 

@@ -43,6 +43,10 @@ def test_training_lines_give_step_loss_w_data_rate_and_eta(capsys):
     line = capsys.readouterr().err.strip()
     # 400 steps in 40 s: 10 steps/s, 600 to go: 1.0 min
     assert line == "train default: step 400 / 1000, loss 2.500e-01, w_data 0.650, 10.0 steps/s, ETA 1.0 min"
+    clock.now = 100.0
+    lines.maybe(550, {"loss": [0.2]}, 0.6)
+    # the rate of the last interval only: 150 steps in 60 s, 450 to go: 3.0 min
+    assert capsys.readouterr().err.strip().endswith("2.5 steps/s, ETA 3.0 min")
 
 
 def test_the_cfd_stage_prints_lines_in_a_log_and_nothing_when_quiet(capsys, monkeypatch):

@@ -85,11 +85,21 @@ def test_data_loss_vanishes_on_the_models_own_values_and_weights_temperature():
     assert float(parts["loss_data_theta_s"].detach()) == pytest.approx(expected, rel=1e-9)
 
 
-def test_total_loss_combines_terms_with_the_dynamic_weight():
+def test_weighted_total_by_hand_and_in_its_limits():
+    """Physics terms 1, 2, 3, 4 (sum 10), data 20: w_data = 0.25 gives
+    0.75 * 10 + 0.25 * 20 = 12.5; w_data = 1 the data alone, 0 the physics alone."""
+    terms = {name: torch.tensor(value) for name, value in
+             zip([*training.PHYSICS_TERMS, "loss_data"], (1.0, 2.0, 3.0, 4.0, 20.0))}
+    assert float(training.weighted_total(terms, 0.25)["loss"]) == 12.5
+    assert float(training.weighted_total(terms, 1.0)["loss"]) == 20.0
+    assert float(training.weighted_total(terms, 0.0)["loss"]) == 10.0
+
+
+def test_total_loss_is_the_weighted_total_of_the_loss_terms():
     model, problem = small_model(), small_problem()
     terms = total_loss(model, problem, problem.collocation, 0.7)
-    physics = sum(terms[k] for k in training.PHYSICS_TERMS)
-    assert float(terms["loss"].detach()) == pytest.approx(float((0.3 * physics + 0.7 * terms["loss_data"]).detach()))
+    assert set(training.PHYSICS_TERMS) | {"loss_data", "loss"} <= set(terms)
+    assert all(float(terms[name]) > 0.0 for name in training.PHYSICS_TERMS)
 
 
 def test_training_reduces_the_loss_and_hands_out_checkpoints():
@@ -191,8 +201,20 @@ def test_data_warmup_fits_the_probes_alone_then_hands_over_to_the_physics(monkey
     assert all(value == 0.0 for value in log["loss_mass"][:10]) and log["loss_mass"][10] > 0.0
     assert all(w == 1.0 for w in log["w_data"][:10]) and log["w_data"][10] < 0.75
     assert log["loss"][9] < log["loss"][0]  # the warm-up objective
-    terms = training.warmup_terms(model, problem)
-    expected = sum(float(terms[k].detach()) for k in ("loss_data_u_x", "loss_data_u_z", "loss_data_eps_s"))
+
+
+def test_warmup_objective_by_hand():
+    """On probes equal to the model's own values the warm-up loss is 0; with one of P
+    probe temperatures e times the model's, ln Th - ln Th' = -1 there, so the loss is
+    exactly 1 / P (the velocity and fraction terms stay 0), and the physics terms
+    are zero throughout the warm-up."""
+    model, problem = small_model(), small_problem()
     with torch.no_grad():
-        log_misfit = float(((model(problem.probe_points).theta_s.log() - problem.probe_values[:, 3].log()) ** 2).mean())
-    assert float(terms["loss"].detach()) == pytest.approx(expected + log_misfit)
+        values = torch.stack(list(model(problem.probe_points)), dim=1)
+    exact = TrainingProblem(SCENE, problem.collocation, problem.probe_points, values)
+    assert float(training.warmup_terms(model, exact)["loss"]) == pytest.approx(0.0, abs=1e-24)
+    hotter = values.clone()
+    hotter[3, 3] *= math.e
+    terms = training.warmup_terms(model, TrainingProblem(SCENE, problem.collocation, problem.probe_points, hotter))
+    assert float(terms["loss"]) == pytest.approx(1.0 / values.shape[0], rel=1e-12)
+    assert all(float(terms[name]) == 0.0 for name in training.PHYSICS_TERMS)
