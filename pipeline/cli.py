@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     probes(train)
     training(train)
     train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    train.add_argument("--validate", action="store_true",
+                       help="also train on 7/8 of the probes and score the held-out eighth -> validation.json")
 
     score = stages.add_parser("score", help="L2 errors -> scores.json")
     common(score)
@@ -90,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     training(run_all)
     run_all.add_argument("--seed", type=int, default=0)
     run_all.add_argument("--noise", type=float, default=0.0)
+    run_all.add_argument("--validate", action="store_true",
+                         help="add the held-out probe validation (validation.json; a second training)")
 
     check = commands.add_parser("check", help="validate an external field file")
     check.add_argument("file", type=Path)
@@ -105,6 +109,15 @@ def build_parser() -> argparse.ArgumentParser:
                        help="with --residual: height (m) where the developed region starts "
                             "(default: 0.15/0.84 of the field's height)")
     check.add_argument("--json", action="store_true", help="with --residual: one JSON line")
+
+    predict = commands.add_parser("predict", help="evaluate a trained model.h5 on any grid or at points")
+    predict.add_argument("model", type=Path)
+    where = predict.add_mutually_exclusive_group()
+    where.add_argument("--grid", help="NXxNZ cell centres over the scene's domain")
+    where.add_argument("--points", type=Path, help="CSV file with columns x, z (m)")
+    predict.add_argument("--out", type=Path, required=True, help="NetCDF file to write")
+    predict.add_argument("--scene", default=None,
+                         help="scene (default: the one recorded beside the model, else pipe)")
 
     study = commands.add_parser("study", help="sparsity or cost studies -> results/studies/")
     study.add_argument("kind", choices=("sparsity", "cost"))
@@ -152,6 +165,10 @@ def dispatch(args: argparse.Namespace) -> int:
         from pipeline import cfd_stage
 
         return cfd_stage.bench_main(args)
+    if args.command == "predict":
+        from pipeline import predict
+
+        return predict.main(args)
     if args.command == "study":
         from pipeline import studies
 

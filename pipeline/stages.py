@@ -87,6 +87,10 @@ class Case:
         return self.run_dir / "scores.json"
 
     @property
+    def validation_path(self) -> Path:
+        return self.run_dir / "validation.json"
+
+    @property
     def figures_dir(self) -> Path:
         return self.run_dir / "figures"
 
@@ -279,6 +283,31 @@ def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume
     return True
 
 
+def stage_validate(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
+                   progress: bool = True) -> bool:
+    """``validation.json``: held-out probe errors of a PINN trained on the other probes
+    (:mod:`pipeline.validation`; no reference field enters it)."""
+    from pipeline import validation
+
+    _require(case.reference_path, "cfd")
+    _require(case.probes_path, "sample")
+    key = io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
+                             scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
+                             probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed)
+    if _recorded_key(case.validation_path) == key:
+        say(f"validate  up to date   {case.validation_path}")
+        return False
+    say(f"validate  running      budget {budget!r}, 1/8 of the probes held out -> {case.run_dir / 'validation'}")
+    result = validation.validate(case.scene, case.reference_path, case.probes_path, case.run_dir, budget=budget,
+                                 device=device, seed=seed, probes=case.probes, progress=progress)
+    validation.write(result, case.validation_path, key)
+    held = result["held_out_l2"]
+    say(f"validate  wrote        {case.validation_path} (held-out probe L2: "
+        + ", ".join(f"{name} {held[name]:.3g}" for name in ("u_z", "eps_s", "theta_s") if held[name] is not None)
+        + ")")
+    return True
+
+
 # The CFD and training stages decide for themselves whether their output is up to date,
 # but asking them means importing FiPy and torch (seconds). Once they have said yes, the
 # answer is remembered in run.json under a key of everything it rests on -- the input
@@ -441,8 +470,9 @@ def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None)
 
 
 def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: int = 0,
-             noise: float = 0.0, progress: bool = True, report: bool = True) -> int:
-    """Every stage of one case that is not up to date; the count of stages that ran."""
+             noise: float = 0.0, progress: bool = True, report: bool = True, validate: bool = False) -> int:
+    """Every stage of one case that is not up to date; the count of stages that ran.
+    ``validate`` adds the held-out probe validation after the score."""
     ran = 0
     timed = [
         ("cfd", lambda: stage_reference(case, resume=True, progress=progress), {}),
@@ -452,6 +482,9 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
         ("score", lambda: stage_score(case), {}),
         ("figures", lambda: stage_figures(case), {}),
     ]
+    if validate:
+        timed.append(("validate", lambda: stage_validate(case, budget=budget, device=device, seed=seed,
+                                                         progress=progress), {"budget": budget}))
     for stage, action, extra in timed:
         started = time.perf_counter()
         if action():
@@ -579,6 +612,9 @@ def main(args: argparse.Namespace) -> int:
         if case.external_reference is not None:
             stage_reference(case)
         stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args))
+        if getattr(args, "validate", False):
+            stage_validate(case, budget=args.budget, device=args.device, seed=int(getattr(args, "seed", 0) or 0),
+                           progress=_progress(args))
         return 0
     if args.stage == "score":
         stage_score(case)
@@ -590,7 +626,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.stage == "all":
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
-                       progress=_progress(args))
+                       progress=_progress(args), validate=getattr(args, "validate", False))
         elapsed = time.perf_counter() - started
         if ran == 0:
             say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "

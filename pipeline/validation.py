@@ -1,0 +1,116 @@
+"""Held-out probe validation: how well a recipe predicts measurements it did not see,
+from what a user has (the probes), with no reference field.
+
+A fixed, seeded eighth of the probe points (:data:`HELD_OUT_FRACTION`; for the
+paper's 640-point cases 80 points, the size of one height) is held out; a second PINN
+is trained on the remaining probes with the same scene, budget and seed; its
+prediction at the held-out points is compared with their measured values (noisy
+ones, if the probes are noisy: that is what a user would have). The figure per
+quantity is the L2 relative error of SPEC section 5 over the held-out points.
+
+Probes sit on cell centres of the reference grid (SPEC section 3), so the validation
+model's reconstruction on that grid holds its prediction at each held-out point
+exactly. The reference grid gives the collocation points; the reference *fields* enter
+nothing here (the validation model's own training records their L2 in its model.h5,
+as every run does, and validation.json does not read it).
+
+Files: ``<run>/validation/`` holds the fit probes, the validation model.h5 and its
+reconstruction (not committed); ``<run>/validation.json`` beside ``scores.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cfd.scene import Scene
+from pipeline import io
+
+HELD_OUT_FRACTION = 1.0 / 8.0
+#: The split's seed is the run's seed plus this, so the held-out set differs from any
+#: random probe draw made with the run's seed.
+SPLIT_SEED_OFFSET = 7919
+QUANTITIES = ("u_x", "u_z", "eps_s", "theta_s")
+VALIDATION_VERSION = 1
+
+
+def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, held-out) probe indices, sorted: a seeded ceil(count / 8) held out."""
+    if count < 2:
+        raise ValueError(f"{count} probe points cannot be split into a fit and a held-out set")
+    held = max(1, int(round(count * HELD_OUT_FRACTION)))
+    rng = np.random.default_rng(seed + SPLIT_SEED_OFFSET)
+    held_out = np.sort(rng.choice(count, size=held, replace=False))
+    fit = np.setdiff1d(np.arange(count), held_out)
+    return fit, held_out
+
+
+def held_out_errors(reconstruction, probes, held_out: np.ndarray) -> dict[str, float | None]:
+    """L2 relative error (SPEC section 5) of the reconstruction at the held-out probes,
+    read at the cell centre each probe sits on."""
+    x, z = reconstruction[io.X].values, reconstruction[io.Z].values
+    px, pz = probes["x"].values[held_out], probes["z"].values[held_out]
+    columns = np.abs(x[None, :] - px[:, None]).argmin(axis=1)
+    rows = np.abs(z[None, :] - pz[:, None]).argmin(axis=1)
+    errors = {}
+    for name in QUANTITIES:
+        predicted = reconstruction[name].values[rows, columns]
+        measured = probes[name].values[held_out]
+        scale = float(np.sqrt(np.mean(measured ** 2)))
+        errors[name] = None if scale == 0.0 else float(np.sqrt(np.mean((predicted - measured) ** 2)) / scale)
+    return errors
+
+
+def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Path, *, budget: str,
+             device: str, seed: int, probes: str, progress: bool = True) -> dict:
+    """Train the validation model (resuming / skipping as the training stage does) and
+    write ``run_dir/validation.json``; returns its content."""
+    from pipeline import train_stage
+
+    all_probes = io.open_dataset(probes_path)
+    count = all_probes.sizes[io.PROBE]
+    fit, held_out = holdout_indices(count, seed)
+    directory = Path(run_dir) / "validation"
+    fit_path = directory / "probes_fit.nc"
+    source = f"{io.file_sha256(probes_path)} seed {seed + SPLIT_SEED_OFFSET} fraction {HELD_OUT_FRACTION}"
+    if not fit_path.is_file() or io.open_dataset(fit_path).attrs.get("validation_source") != source:
+        # written only when the probes or the split change: the training stage keys
+        # its cache on this file's bytes
+        fit_probes = all_probes.isel({io.PROBE: fit})
+        fit_probes.attrs.update({
+            "validation_source": source,
+            "validation_split": f"fit: {fit.size} of {count} probes, held out: {held_out.size}",
+            "history": f"{all_probes.attrs.get('history', '')}; validation fit split".strip("; ")})
+        io.write_atomic(fit_probes, fit_path)
+    reconstruction_path = train_stage.run_train(
+        scene, reference_path, fit_path, directory, budget=budget, device=device, resume=True,
+        progress=progress, seed=seed, probes=probes)
+    reconstruction = io.open_dataset(reconstruction_path)
+    model_history = _final_losses(directory / train_stage.MODEL_FILE)
+    result = {
+        "version": VALIDATION_VERSION,
+        "probes": probes,
+        "split": {"held_out": int(held_out.size), "fit": int(fit.size), "fraction": HELD_OUT_FRACTION,
+                  "seed": int(seed) + SPLIT_SEED_OFFSET, "held_out_indices": held_out.tolist()},
+        "held_out_l2": held_out_errors(reconstruction, all_probes, held_out),
+        "budget": budget,
+        "iterations": int(reconstruction.attrs.get("iterations", 0)),
+        "wall_s": float(reconstruction.attrs.get("wall_s", float("nan"))),
+        "final_training_losses": model_history,
+        "note": "no reference field enters this file: errors are against the held-out probe values",
+    }
+    return result
+
+
+def _final_losses(model_path: Path) -> dict[str, float]:
+    from pipeline.figures import read_history
+
+    history = read_history(model_path)
+    return {name: float(values[-1]) for name, values in history.items()
+            if name.startswith("loss") and len(values)}
+
+
+def write(result: dict, path: Path, key: str) -> Path:
+    return io.write_bytes_atomic((json.dumps({**result, "inputs_sha256": key}, indent=2) + "\n").encode(), path)

@@ -1,0 +1,108 @@
+"""Held-out probe validation: the split, the error at held-out probes by hand, and
+`run all --validate` through the real training stage, with no reference field in it."""
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from _synthetic_fields import FakeStages
+from pipeline import io, stages, validation
+from pipeline.cli import main
+
+
+def test_the_split_holds_out_a_seeded_eighth_and_partitions_the_probes():
+    fit, held = validation.holdout_indices(640, seed=0)
+    assert held.size == 80 and fit.size == 560
+    assert np.array_equal(np.sort(np.concatenate([fit, held])), np.arange(640))
+    again_fit, again_held = validation.holdout_indices(640, seed=0)
+    assert np.array_equal(held, again_held)
+    assert not np.array_equal(held, validation.holdout_indices(640, seed=1)[1])
+    with pytest.raises(ValueError):
+        validation.holdout_indices(1, seed=0)
+
+
+def _probes_and_field():
+    x = np.array([-0.5, 0.5]) * 0.01
+    z = np.array([0.1, 0.2, 0.3])
+    field = {name: (("z", "x"), np.arange(6, dtype=float).reshape(3, 2) + offset)
+             for name, offset in zip(validation.QUANTITIES, (1.0, 2.0, 3.0, 4.0))}
+    reconstruction = xr.Dataset(field, coords={"x": x, "z": z})
+    px, pz = np.array([x[0], x[1], x[1]]), np.array([z[0], z[1], z[2]])
+    probes = xr.Dataset({name: ("probe", reconstruction[name].values[[0, 1, 2], [0, 1, 1]])
+                         for name in validation.QUANTITIES} | {"x": ("probe", px), "z": ("probe", pz)})
+    return reconstruction, probes
+
+
+def test_held_out_errors_by_hand():
+    reconstruction, probes = _probes_and_field()
+    held = np.array([0, 2])
+    assert validation.held_out_errors(reconstruction, probes, held) == {name: 0.0 for name in validation.QUANTITIES}
+    off = reconstruction.copy(deep=True)
+    for name in validation.QUANTITIES:
+        off[name] = off[name] * 1.1
+    errors = validation.held_out_errors(off, probes, held)
+    assert all(value == pytest.approx(0.1) for value in errors.values())
+
+
+def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
+    from pinn import training
+
+    fakes = FakeStages()
+    monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
+    monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
+    out = ["--scene", "pipe_tiny", "--out", str(tmp_path / "results"), "--budget", "test", "--quiet"]
+    assert main(["run", "all", *out, "--validate"]) == 0
+    run_dir = tmp_path / "results" / "pipe_tiny" / "heights8"
+    result = json.loads((run_dir / "validation.json").read_text())
+    probes = io.open_dataset(run_dir / "probes.nc")
+    count = probes.sizes[io.PROBE]
+    assert result["split"]["held_out"] == round(count / 8) and result["split"]["fit"] == count - round(count / 8)
+    fit = io.open_dataset(run_dir / "validation" / "probes_fit.nc")
+    held = np.array(result["split"]["held_out_indices"])
+    fit_points = set(zip(fit["x"].values.tolist(), fit["z"].values.tolist()))
+    held_points = set(zip(probes["x"].values[held].tolist(), probes["z"].values[held].tolist()))
+    assert not fit_points & held_points
+    assert set(result["held_out_l2"]) == set(validation.QUANTITIES)
+    assert all(np.isfinite(v) and v > 0 for v in result["held_out_l2"].values())
+    assert result["iterations"] == 10
+    capsys.readouterr()
+    assert main(["run", "all", *out, "--validate"]) == 0
+    assert "validate  up to date" in capsys.readouterr().out
+
+
+def test_validation_never_reads_the_reference_fields(tmp_path, monkeypatch):
+    """The held-out errors are bit-identical whatever the reference's fields hold (here
+    scrambled): only its grid (the collocation points) reaches the optimiser; the
+    fields feed only the monitor's record of full-field L2."""
+    from pinn import training
+    from pipeline import train_stage
+
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=6, checkpoint_every=10, monitor_seconds=1e9, log_every=3))
+    from _synthetic_fields import synthetic_reference
+
+    results = []
+    for scramble in (False, True):
+        root = tmp_path / ("scrambled" if scramble else "plain")
+        root.mkdir()
+        reference = synthetic_reference()
+        io.write_atomic(reference, root / "reference.nc")
+        from pipeline.sample import sample_probes
+
+        probes = sample_probes(reference, "heights8", seed=0)
+        io.write_atomic(probes, root / "probes.nc")
+        if scramble:
+            rng = np.random.default_rng(5)
+            for name in ("u_x", "u_z", "eps_s", "theta_s"):
+                values = reference[name].values.copy()
+                rng.shuffle(values.reshape(-1))
+                reference[name] = (reference[name].dims, values, reference[name].attrs)
+            io.write_atomic(reference, root / "reference.nc")
+        result = validation.validate(train_stage.load_scene("pipe_tiny"), root / "reference.nc", root / "probes.nc",
+                                     root, budget="test", device="cpu", seed=0, probes="heights8", progress=False)
+        results.append(result["held_out_l2"])
+    assert results[0] == results[1]
