@@ -11,6 +11,7 @@ from cfd import faces as fc
 from cfd import solver
 from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend, convection_correction
 from cfd.scene import load_scene, parse_scene
+from test_solver_backends import random_equation
 
 LIMITED = [scheme for scheme in fc.CONVECTION_SCHEMES if scheme != "upwind"]
 
@@ -115,13 +116,7 @@ def test_direct_deferred_correction_matches_fipys_limited_term(scheme, seed):
     direct = DirectBackend(nx, nz, dx, dz, dirichlet, convection=scheme)
     theirs_backend = FipyBackend(mesh, nx, nz, dirichlet, list(dirichlet), {}, convection=scheme)
     for name in dirichlet:
-        equation = Equation(
-            diagonal=rng.uniform(1.0, 2.0, (nz, nx)), source=rng.uniform(-1.0, 1.0, (nz, nx)),
-            flux_x=rng.uniform(-1.0, 1.0, (nz, nx + 1)), flux_z=rng.uniform(-1.0, 1.0, (nz + 1, nx)),
-            gamma_x=rng.uniform(1e-3, 1e-2, (nz, nx + 1)), gamma_z=rng.uniform(1e-3, 1e-2, (nz + 1, nx)),
-        )
-        equation.flux_x[:, [0, -1]] = 0.0
-        equation.flux_z[[0, -1]] = 0.0
+        equation = random_equation(rng, nx, nz)
         guess = rng.uniform(0.0, 1.0, (nz, nx))
         assert np.abs(convection_correction(equation, guess, scheme, dx, dz)).max() > 1e-3
         ours = direct.solve(name, equation, guess)

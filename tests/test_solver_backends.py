@@ -6,6 +6,19 @@ import pytest
 from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend
 
 
+def random_equation(rng, nx, nz):
+    """An equation with random positive diagonal and diffusion, random face fluxes
+    (zero on exterior faces, as the solver hands them) and a random source."""
+    equation = Equation(
+        diagonal=rng.uniform(1.0, 2.0, (nz, nx)), source=rng.uniform(-1.0, 1.0, (nz, nx)),
+        flux_x=rng.uniform(-1.0, 1.0, (nz, nx + 1)), flux_z=rng.uniform(-1.0, 1.0, (nz + 1, nx)),
+        gamma_x=rng.uniform(1e-3, 1e-2, (nz, nx + 1)), gamma_z=rng.uniform(1e-3, 1e-2, (nz + 1, nx)),
+    )
+    equation.flux_x[:, [0, -1]] = 0.0
+    equation.flux_z[[0, -1]] = 0.0
+    return equation
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_direct_assembly_matches_fipy_terms(seed):
     from fipy import Grid2D
@@ -18,13 +31,7 @@ def test_direct_assembly_matches_fipy_terms(seed):
     direct = DirectBackend(nx, nz, dx, dz, dirichlet)
     fipy_backend = FipyBackend(mesh, nx, nz, dirichlet, list(dirichlet), {})
     for name in dirichlet:
-        equation = Equation(
-            diagonal=rng.uniform(1.0, 2.0, (nz, nx)), source=rng.uniform(-1.0, 1.0, (nz, nx)),
-            flux_x=rng.uniform(-1.0, 1.0, (nz, nx + 1)), flux_z=rng.uniform(-1.0, 1.0, (nz + 1, nx)),
-            gamma_x=rng.uniform(1e-3, 1e-2, (nz, nx + 1)), gamma_z=rng.uniform(1e-3, 1e-2, (nz + 1, nx)),
-        )
-        equation.flux_x[:, [0, -1]] = 0.0
-        equation.flux_z[[0, -1]] = 0.0
+        equation = random_equation(rng, nx, nz)
         ours = direct.solve(name, equation, np.zeros((nz, nx)))
         theirs = fipy_backend.solve(name, equation, np.zeros((nz, nx)))
         np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
