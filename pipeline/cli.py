@@ -121,8 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     study = commands.add_parser("study", help="sparsity or cost studies -> results/studies/")
     study.add_argument("kind", choices=("sparsity", "cost"))
-    study.add_argument("--scheduler", help="address of a dask.distributed scheduler (needs dask)")
-    study.add_argument("--workers", type=int, default=1, help="local worker processes (default: 1)")
+    study.add_argument("--scheduler", help="address of a dask.distributed scheduler whose workers share "
+                                           "this file system (the [distributed] extra)")
+    study.add_argument("--workers", type=int, default=1,
+                       help="a dask LocalCluster of N worker processes (default: 1, run here)")
+    study.add_argument("--seeds", type=int, default=1, help="sparsity: seeds 0 .. N-1 per case (default: 1)")
+    study.add_argument("--noise", dest="noise_levels", default="0",
+                       help="sparsity: probe noise levels, e.g. 0,0.01,0.05,0.1 (default: 0)")
     study.add_argument("--scene", default="pipe")
     study.add_argument("--out", type=Path, default=RESULTS)
     study.add_argument("--cfd", action="store_true",

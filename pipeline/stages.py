@@ -51,6 +51,9 @@ class Case:
     probes: str = "heights8"
     external_reference: Path | None = None
     name_map: tuple[tuple[str, str], ...] = ()
+    #: a study's seed and noise beside the strategy: "" for seed 0 without noise,
+    #: else "_noise0.05", "_seed1", "_noise0.05_seed1" (see :func:`variant_name`)
+    variant: str = ""
 
     @property
     def name(self) -> str:
@@ -68,7 +71,7 @@ class Case:
 
     @property
     def run_dir(self) -> Path:
-        return self.case_dir / self.probes
+        return self.case_dir / f"{self.probes}{self.variant}"
 
     @property
     def probes_path(self) -> Path:
@@ -103,7 +106,16 @@ class Case:
         return self.case_dir / "report.md"
 
     def with_probes(self, probes: str) -> "Case":
-        return Case(self.scene, self.results, probes, self.external_reference, self.name_map)
+        return Case(self.scene, self.results, probes, self.external_reference, self.name_map, self.variant)
+
+    def with_variant(self, seed: int, noise: float) -> "Case":
+        return Case(self.scene, self.results, self.probes, self.external_reference, self.name_map,
+                    variant_name(seed, noise))
+
+
+def variant_name(seed: int, noise: float) -> str:
+    """The run-directory suffix of a seed and a noise level (none for 0 and 0)."""
+    return (f"_noise{noise:g}" if noise else "") + (f"_seed{seed}" if seed else "")
 
 
 def case_from_args(args: argparse.Namespace) -> Case:
@@ -625,6 +637,8 @@ def main(args: argparse.Namespace) -> int:
         stage_report(case)
         return 0
     if args.stage == "all":
+        # another seed or noise level is another run: results/<case>/<probes>_noise0.05_seed1/
+        case = case.with_variant(args.seed, args.noise)
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
                        progress=_progress(args), validate=getattr(args, "validate", False))
         elapsed = time.perf_counter() - started

@@ -79,15 +79,16 @@ def test_run_all_then_a_second_call_does_nothing(tmp_path, fakes, capsys):
 def test_changed_settings_rerun_what_depends_on_them(tmp_path, fakes, fast_figures, capsys):
     out = ["--out", str(tmp_path / "results")]
     assert main(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "1"]) == 0
-    probes_path = tmp_path / "results" / "pipe_tiny" / "random640" / "probes.nc"
-    first = io.read_probes(probes_path)
+    first = io.read_probes(tmp_path / "results" / "pipe_tiny" / "random640_seed1" / "probes.nc")
     capsys.readouterr()
+    # another seed is another run, beside the first (results/<case>/<probes>_seed2/)
     code, text = _run(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "2"], capsys)
     assert code == 0
     assert "cfd       up to date" in text and "sample    wrote" in text and "score     wrote" in text
     assert (fakes.cfd_calls, fakes.train_calls) == (1, 2)
-    second = io.read_probes(probes_path)
+    second = io.read_probes(tmp_path / "results" / "pipe_tiny" / "random640_seed2" / "probes.nc")
     assert second.attrs["seed"] == 2 and not np.array_equal(first.z.values, second.z.values)
+    assert io.read_probes(tmp_path / "results" / "pipe_tiny" / "random640_seed1" / "probes.nc").attrs["seed"] == 1
     code, text = _run(["run", "all", *TINY, *out, "--probes", "random640", "--seed", "2",
                        "--budget", "quick"], capsys)
     assert "sample    up to date" in text and "train     running" in text
@@ -211,7 +212,7 @@ def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_
     assert main(["study", "sparsity", *TINY, *out]) == 0
     studies = tmp_path / "results" / "studies"
     csv = (studies / "sparsity_pipe_tiny.csv").read_text().splitlines()
-    assert len(csv) == 1 + 2 * 5 and csv[0].startswith("strategy,points,region,u_x,u_z")
+    assert len(csv) == 1 + 2 * 5 and csv[0].startswith("strategy,points,noise,seed,region,u_x,u_z")
     assert (studies / "sparsity_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
     assert "`random640` (640 points)" in (studies / "sparsity_pipe_tiny.md").read_text()
     assert fakes.train_calls == 5 and fakes.cfd_calls == 1
@@ -233,7 +234,7 @@ def test_study_scheduler_without_dask_is_a_clear_error(tmp_path, fakes, capsys):
     assert main(["study", "sparsity", *TINY, "--out", str(tmp_path / "results"),
                  "--scheduler", "tcp://127.0.0.1:8786"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "needs dask.distributed, which is not installed" in err
+    assert err.count("\n") == 1 and "need dask.distributed, which is not installed" in err
 
 
 def test_run_all_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
@@ -327,14 +328,3 @@ def test_run_all_real_cfd_and_training_on_pipe_tiny(tmp_path, capsys):
     started = time.perf_counter()
     assert main(["run", "all", *out]) == 0
     assert "nothing to do" in capsys.readouterr().out and time.perf_counter() - started < 5.0
-
-
-def test_study_sparsity_in_local_worker_processes(tmp_path, fakes, fast_figures, capsys):
-    out = ["--out", str(tmp_path / "results")]
-    assert main(["study", "sparsity", *TINY, *out, "--workers", "2"]) == 0  # forked: the fakes hold there
-    text = capsys.readouterr().out
-    assert text.count("study     done") == 5
-    assert len((tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv").read_text().splitlines()) == 11
-    capsys.readouterr()
-    assert main(["study", "sparsity", *TINY, *out]) == 0
-    assert "train     running" not in capsys.readouterr().out

@@ -1,0 +1,81 @@
+"""Studies on dask.distributed: a LocalCluster of two worker processes gives the same
+scores as the sequential run, and a worker killed mid-task leaves no half file while a
+rerun finishes only what is missing."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from _synthetic_fields import FakeStages
+from pipeline import stages, studies
+from pipeline.cli import build_parser, main
+
+distributed = pytest.importorskip("dask.distributed")
+TINY = ["--scene", "pipe_tiny"]
+
+
+@pytest.fixture
+def forked_workers(monkeypatch):
+    """Worker processes forked from this one, so that the fake CFD stage and the short
+    test budgets registered here hold there too; one torch thread everywhere, so that
+    both runs do the same arithmetic."""
+    import dask
+    from pinn import training
+
+    fakes = FakeStages()
+    monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
+    monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
+    monkeypatch.setenv("GRANULAR_PINN_THREADS", "1")
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=12, checkpoint_every=6, monitor_seconds=1e9, log_every=6))
+    monkeypatch.setitem(training.BUDGETS, "slow_test", training.Budget(
+        "slow_test", "fast", iterations=1500, checkpoint_every=20, monitor_seconds=1e9, log_every=20))
+    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+        yield
+
+
+def _scores(root):
+    return {path.parent.name: json.loads(path.read_text())["full_field"]
+            for path in sorted((root / "pipe_tiny").glob("*/scores.json"))}
+
+
+def test_a_local_cluster_gives_the_sequential_scores(tmp_path, forked_workers, capsys):
+    common = ["study", "sparsity", *TINY, "--budget", "test", "--noise", "0,0.05"]
+    assert main([*common, "--out", str(tmp_path / "here")]) == 0
+    assert main([*common, "--out", str(tmp_path / "cluster"), "--workers", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "dashboard http" in out and out.count("study     done") == 10
+    here, cluster = _scores(tmp_path / "here"), _scores(tmp_path / "cluster")
+    assert set(here) == {f"{p}{suffix}" for p in ("heights8", "heights6", "heights4", "heights2", "random640")
+                         for suffix in ("", "_noise0.05")}
+    assert here == cluster
+    rows = (tmp_path / "cluster" / "studies" / "sparsity_pipe_tiny.csv").read_text().splitlines()
+    assert rows[0].startswith("strategy,points,noise,seed,region") and len(rows) == 1 + 2 * 10
+
+
+def test_a_worker_killed_mid_task_leaves_no_half_file_and_the_rerun_finishes_it(tmp_path, forked_workers):
+    args = build_parser().parse_args(["study", "sparsity", *TINY, "--budget", "slow_test",
+                                      "--out", str(tmp_path)])
+    case = stages.case_from_args(args)
+    stages.stage_reference(case, progress=False)
+    run_dir = case.with_probes("heights8").run_dir
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0") as cluster, distributed.Client(cluster) as client:
+        future = client.submit(studies.run_one, args, "heights8", pure=False)
+        deadline = time.monotonic() + 120
+        while not (run_dir / "model.h5").is_file():
+            assert time.monotonic() < deadline and not future.done(), "no checkpoint appeared"
+            time.sleep(0.2)
+        client.restart()  # kills the worker process mid-training
+        assert not future.done() or future.status != "finished"
+    leftovers = [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
+    assert leftovers == []
+    assert not (run_dir / "reconstruction.nc").exists()
+    probes_written = (run_dir / "probes.nc").stat().st_mtime_ns
+    assert studies.run_one(args, "heights8") == "heights8"
+    assert (run_dir / "probes.nc").stat().st_mtime_ns == probes_written  # only what was missing ran
+    scores = json.loads((run_dir / "scores.json").read_text())
+    assert scores["iterations"] == 1500
+    assert all(np.isfinite(v) for v in scores["full_field"].values() if v is not None)
