@@ -72,16 +72,52 @@ def resolve_device(device: str) -> torch.device:
 
 def pick_threads(threads: int | None = None) -> int:
     """Torch threads for training: ``threads``, else $GRANULAR_PINN_THREADS, else every
-    core on an idle machine and one on a busy one (1-minute load >= 1). Measured on the
-    2-core machine with two other jobs running: one thread 3.6 s, two threads 13.3 s for
-    the same 16 steps, because OpenMP threads that share a core with another process
-    spin-wait on each other."""
+    core when no other process is running on the machine, and one when others are.
+
+    Measured with ``pipeline bench pinn --threads N`` (4096 points, float32, compiled
+    jets, ms per training step) on the project's 2-core machine:
+
+    | machine                          | 1 thread | 2 threads |
+    |----------------------------------|----------|-----------|
+    | idle                             | 35.4     | 25.7      |
+    | one other CPU-bound process      | 36.5     | 53.8      |
+
+    Two threads are 1.4x faster alone and 1.5x slower beside one busy process (OpenMP
+    threads that share a core spin-wait on each other). Others are counted from the
+    instantaneous number of running tasks (/proc/loadavg, less this process; the
+    median of five looks 0.1 s apart), not from the 1-minute load average, which
+    still counts this process's own CFD stage after ``run all`` has finished it.
+    Where /proc is absent, the load average (>= 1: busy) decides.
+    """
     if threads is None:
         threads = int(os.environ.get("GRANULAR_PINN_THREADS", "0")) or None
     if threads is None:
         cores = os.cpu_count() or 1
-        threads = 1 if os.getloadavg()[0] >= 1.0 else cores
+        others = other_running_tasks()
+        if others is None:
+            busy = os.getloadavg()[0] >= 1.0
+        else:
+            busy = others >= max(cores - 1, 1)
+        threads = 1 if busy else cores
     return max(1, int(threads))
+
+
+def other_running_tasks(looks: int = 5, pause: float = 0.1) -> int | None:
+    """Runnable tasks on the machine other than this one (median of ``looks``), from
+    the fourth field of /proc/loadavg ("running/total"); None without /proc."""
+    import statistics
+    import time
+
+    counts = []
+    for look in range(looks):
+        try:
+            running = int(Path("/proc/loadavg").read_text().split()[3].split("/")[0])
+        except (OSError, ValueError, IndexError):
+            return None
+        counts.append(max(running - 1, 0))
+        if look < looks - 1:
+            time.sleep(pause)
+    return int(statistics.median(counts))
 
 
 def _file_sha256(path: Path) -> str:

@@ -176,3 +176,33 @@ def test_checkpoint_round_trip_of_the_lbfgs_polish(tmp_path, monkeypatch):
     polisher = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, history_size=50,
                                  line_search_fn="strong_wolfe")
     polisher.load_state_dict(loaded["polish_optimizer"])
+
+
+def test_threads_follow_the_other_running_processes(monkeypatch):
+    """Every core on an otherwise idle machine, one thread beside a busy process, an
+    explicit count or $GRANULAR_PINN_THREADS first; the 1-minute load average (which
+    counts this process's own finished CFD stage) decides only without /proc."""
+    from pipeline import train_stage
+
+    monkeypatch.delenv("GRANULAR_PINN_THREADS", raising=False)
+    monkeypatch.setattr(train_stage.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(train_stage.os, "getloadavg", lambda: (1.9, 1.9, 1.9))
+    monkeypatch.setattr(train_stage, "other_running_tasks", lambda: 0)
+    assert train_stage.pick_threads() == 2
+    monkeypatch.setattr(train_stage, "other_running_tasks", lambda: 1)
+    assert train_stage.pick_threads() == 1
+    monkeypatch.setattr(train_stage, "other_running_tasks", lambda: None)
+    assert train_stage.pick_threads() == 1
+    assert train_stage.pick_threads(3) == 3
+    monkeypatch.setenv("GRANULAR_PINN_THREADS", "2")
+    assert train_stage.pick_threads() == 2
+
+
+def test_other_running_tasks_reads_proc_loadavg(monkeypatch, tmp_path):
+    from pipeline import train_stage
+
+    fake = tmp_path / "loadavg"
+    fake.write_text("1.50 1.20 0.90 3/412 12345\n")
+    real_path = train_stage.Path
+    monkeypatch.setattr(train_stage, "Path", lambda p: fake if p == "/proc/loadavg" else real_path(p))
+    assert train_stage.other_running_tasks(looks=3, pause=0.0) == 2
