@@ -265,34 +265,22 @@ def validate_field(dataset: xr.Dataset, origin: str, eps_max: float = 0.63) -> N
 # Units: what a file may say, and the factor that brings it to SI.
 # ---------------------------------------------------------------------------------
 
-#: Base units a unit string may be built from: name -> (SI factor, (length, time, mass)).
-_BASE_UNITS = {
-    "m": (1.0, (1, 0, 0)), "metre": (1.0, (1, 0, 0)), "meter": (1.0, (1, 0, 0)),
-    "metres": (1.0, (1, 0, 0)), "meters": (1.0, (1, 0, 0)),
-    "cm": (1e-2, (1, 0, 0)), "centimetre": (1e-2, (1, 0, 0)), "centimeter": (1e-2, (1, 0, 0)),
-    "centimetres": (1e-2, (1, 0, 0)), "centimeters": (1e-2, (1, 0, 0)),
-    "mm": (1e-3, (1, 0, 0)), "millimetre": (1e-3, (1, 0, 0)), "millimeter": (1e-3, (1, 0, 0)),
-    "millimetres": (1e-3, (1, 0, 0)), "millimeters": (1e-3, (1, 0, 0)),
-    "s": (1.0, (0, 1, 0)), "sec": (1.0, (0, 1, 0)), "second": (1.0, (0, 1, 0)),
-    "seconds": (1.0, (0, 1, 0)),
-    "kg": (1.0, (0, 0, 1)), "g": (1e-3, (0, 0, 1)),
-    "J": (1.0, (2, -2, 1)),
-}
 #: Spellings of a pure number; the factor brings it to a fraction.
 _DIMENSIONLESS = {"1": 1.0, "-": 1.0, "": 1.0, "none": 1.0, "dimensionless": 1.0,
                   "fraction": 1.0, "%": 1e-2, "percent": 1e-2}
-#: The dimension (length, time, mass) each contract quantity must have.
-_DIMENSIONS = {"m": (1, 0, 0), "m s-1": (1, -1, 0), "m2 s-2": (2, -2, 0), "1": (0, 0, 0)}
-_UNIT_TOKEN = re.compile(r"^([A-Za-z]+)(?:\^|\*\*)?(\(?[-+]?\d+\)?)?$")
+#: The units a field file may be written in: the SI and CGS units MFIX and OpenFOAM
+#: write. Anything else that pint knows (feet, furlongs) is refused rather than
+#: converted, so that a mislabelled file stops with a clear message.
+_ACCEPTED_UNITS = {"meter", "centimeter", "millimeter", "second", "kilogram", "gram", "joule"}
 
 
 def si_factor(units: str, expected: str) -> float | None:
     """The factor that brings a value in ``units`` to the contract's ``expected`` SI
-    units (one of "m", "m s-1", "m2 s-2", "1"), or None when ``units`` cannot be read
-    or has another dimension.
+    units (one of "m", "m s-1", "m2 s-2", "1"), or None when ``units`` cannot be read,
+    is not one of the accepted metric units, or has another dimension.
 
-    Accepts UDUNITS-style products and quotients: "cm", "m/s", "cm s-1", "m s^-1",
-    "m2 s-2", "m^2/s^2", "(m/s)^2", "J/kg", "mm", "%".
+    UDUNITS strings are read by pint through cf_xarray's UDUNITS registry: "cm",
+    "m/s", "cm s-1", "m s^-1", "m2 s-2", "m^2/s^2", "(m/s)^2", "J/kg", "mm", "sec".
     """
     text = units.strip()
     if expected == "1":
@@ -301,39 +289,20 @@ def si_factor(units: str, expected: str) -> float | None:
         if text in ("m3 m-3", "m3/m3", "m^3/m^3"):
             return 1.0
         return None
-    squared = re.fullmatch(r"\(\s*(.+?)\s*\)\s*(?:\^|\*\*)?\s*2", text)
-    if squared:
-        inner = _parse_units(squared.group(1))
-        parsed = None if inner is None else (inner[0] ** 2, tuple(2 * d for d in inner[1]))
-    else:
-        parsed = _parse_units(text)
-    if parsed is None or parsed[1] != _DIMENSIONS[expected]:
-        return None
-    return parsed[0]
+    from cf_xarray.units import units as registry
+    from pint.errors import DimensionalityError
 
-
-def _parse_units(text: str) -> tuple[float, tuple[int, int, int]] | None:
-    """A product of powers of base units, with at most one '/', to (factor, dimension)."""
-    numerator, slash, denominator = text.replace("**", "^").partition("/")
-    if "/" in denominator:
+    text = re.sub(r"\bsec\b", "s", text)  # pint reads 'sec' as the secant's unit
+    try:
+        quantity = registry.Quantity(1.0, text)
+    except Exception:  # pint raises several kinds on a malformed string
         return None
-    factor, dims = 1.0, [0, 0, 0]
-    for part, sign in ((numerator, 1), (denominator, -1)):
-        tokens = [t for t in re.split(r"[\s.*·]+", part.strip()) if t]
-        if sign == -1 and slash and not tokens:
-            return None
-        for token in tokens:
-            match = _UNIT_TOKEN.match(token)
-            if not match or match.group(1) not in _BASE_UNITS:
-                return None
-            power = sign * int(match.group(2).strip("()")) if match.group(2) else sign
-            base_factor, base_dims = _BASE_UNITS[match.group(1)]
-            factor *= base_factor ** power
-            for axis in range(3):
-                dims[axis] += power * base_dims[axis]
-    if not numerator.strip():
+    if not {name for name, _ in quantity.unit_items()} <= _ACCEPTED_UNITS:
         return None
-    return factor, tuple(dims)
+    try:
+        return float(quantity.to(expected).magnitude)
+    except DimensionalityError:
+        return None
 
 
 # ---------------------------------------------------------------------------------
