@@ -155,7 +155,8 @@ def _list_scenes() -> int:
     for name in builtin_scene_names():
         scene = load_scene(name)
         grid = f"{scene.grid.nx}x{scene.grid.nz}"
-        print(f"{name:<24} {grid:>8}  effects: {', '.join(scene.effects.names()) or 'none'}")
+        print(f"{name:<28} {grid:>8}  convection: {scene.solver.convection:<8}  "
+              f"effects: {', '.join(scene.effects.names()) or 'none'}")
     return 0
 
 

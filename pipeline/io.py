@@ -138,12 +138,17 @@ def atomic_output(path: str | Path):
     """Yield a temporary path beside ``path``; on a clean exit rename it onto ``path``.
 
     A crash (or any exception) inside the block leaves the old file or none, never a
-    half-written one, and removes the temporary file. The result gets the mode an
-    ordinary new file gets (mkstemp makes 0600; results are shared and committed).
+    half-written one, and removes the temporary file. A process killed outright
+    (SIGKILL, a dask worker restarted mid-write) cannot remove it: the temporary's name
+    carries the writer's PID, and the next write of the same file removes the
+    temporaries of writers that are gone (:func:`remove_orphaned_temporaries`). The
+    result gets the mode an ordinary new file gets (mkstemp makes 0600; results are
+    shared and committed).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_orphaned_temporaries(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(handle)
     try:
         yield Path(temporary)
@@ -154,6 +159,34 @@ def atomic_output(path: str | Path):
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def remove_orphaned_temporaries(path: Path) -> list[Path]:
+    """Remove the temporaries of ``path`` (``.<name>.<pid>.<random>.tmp``) whose writing
+    process no longer exists on this machine; returns what was removed."""
+    removed = []
+    for candidate in path.parent.glob(f".{glob_escape(path.name)}.*.tmp"):
+        middle = candidate.name[len(path.name) + 2: -len(".tmp")]
+        pid_text = middle.split(".", 1)[0]
+        if not pid_text.isdigit() or _process_alive(int(pid_text)):
+            continue
+        candidate.unlink(missing_ok=True)
+        removed.append(candidate)
+    return removed
+
+
+def glob_escape(name: str) -> str:
+    return re.sub(r"([*?\[])", r"[\1]", name)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def netcdf_encoding(dataset: xr.Dataset) -> dict[str, dict]:

@@ -226,6 +226,8 @@ def test_scenes_lists_every_builtin_with_its_effects(capsys):
     assert main(["scenes"]) == 0
     out = capsys.readouterr().out
     assert "pipe_tiny" in out and "20x140" in out and "collisional_stress" in out
+    pipe = next(line for line in out.splitlines() if line.split()[0] == "pipe")
+    assert "convection: van_leer" in pipe
 
 
 def test_console_script_prints_no_traceback(tmp_path):

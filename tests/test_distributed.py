@@ -70,12 +70,17 @@ def test_a_worker_killed_mid_task_leaves_no_half_file_and_the_rerun_finishes_it(
             time.sleep(0.2)
         client.restart()  # kills the worker process mid-training
         assert not future.done() or future.status != "finished"
-    leftovers = [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
-    assert leftovers == []
+    # no half file under any output's name: the checkpoint that exists opens whole;
+    # a temporary the killed writer left behind is removed by the next write of it
     assert not (run_dir / "reconstruction.nc").exists()
+    import h5py
+
+    with h5py.File(run_dir / "model.h5", "r") as handle:
+        assert "state" in handle
     probes_written = (run_dir / "probes.nc").stat().st_mtime_ns
     assert studies.run_one(args, "heights8") == "heights8"
     assert (run_dir / "probes.nc").stat().st_mtime_ns == probes_written  # only what was missing ran
+    assert [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")] == []
     scores = json.loads((run_dir / "scores.json").read_text())
     assert scores["iterations"] == 1500
     assert all(np.isfinite(v) for v in scores["full_field"].values() if v is not None)

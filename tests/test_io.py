@@ -176,3 +176,23 @@ def test_x_measured_from_the_wall_is_moved_to_the_centreline(tmp_path, reference
     io.write_atomic(off_centre, tmp_path / "off.nc")
     field, _ = io.read_any_field(tmp_path / "off.nc", MATERIAL)
     np.testing.assert_allclose(field.x.values, reference.x.values + 0.01)
+
+
+def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
+    """A writer killed mid-write leaves .<name>.<pid>.<random>.tmp; the next atomic
+    write of that file removes it when the PID is gone, and leaves a live writer's."""
+    import os
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    orphan = tmp_path / f".scores.json.{gone}.abc123.tmp"
+    orphan.write_text("half")
+    alive = tmp_path / f".scores.json.{os.getpid()}.def456.tmp"
+    alive.write_text("in progress")
+    other = tmp_path / f".model.h5.{gone}.xyz.tmp"
+    other.write_text("half")
+    io.write_bytes_atomic(b"{}\n", tmp_path / "scores.json")
+    assert not orphan.exists() and alive.exists() and other.exists()
+    assert (tmp_path / "scores.json").read_bytes() == b"{}\n"
