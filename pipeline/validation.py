@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfd.errors import BadInput
 from cfd.scene import Scene
 from pipeline import io
 
@@ -37,7 +38,8 @@ VALIDATION_VERSION = 1
 
 
 def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(fit, held-out) probe indices, sorted: a seeded ceil(count / 8) held out."""
+    """(fit, held-out) probe indices, sorted: a seeded round(count / 8) (at least one)
+    held out."""
     if count < 2:
         raise ValueError(f"{count} probe points cannot be split into a fit and a held-out set")
     held = max(1, int(round(count * HELD_OUT_FRACTION)))
@@ -71,7 +73,10 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
 
     all_probes = io.open_dataset(probes_path)
     count = all_probes.sizes[io.PROBE]
-    fit, held_out = holdout_indices(count, seed)
+    try:
+        fit, held_out = holdout_indices(count, seed)
+    except ValueError as error:
+        raise BadInput(f"{probes_path}: {error} (--validate needs at least 2 probes)") from None
     directory = Path(run_dir) / "validation"
     fit_path = directory / "probes_fit.nc"
     source = f"{io.file_sha256(probes_path)} seed {seed + SPLIT_SEED_OFFSET} fraction {HELD_OUT_FRACTION}"
