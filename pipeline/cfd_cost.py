@@ -31,6 +31,7 @@ import numpy as np
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene, parse_scene
 from pipeline import cfd_stage, io, stages
+from pipeline.score import l2_relative_error
 
 DEFAULT_GRIDS = ((20, 140), (40, 280), (80, 560), (160, 1120))
 DEFAULT_SCHEMES = ("upwind", "van_leer")
@@ -76,7 +77,9 @@ def rung_scene(base: Scene, nx: int, nz: int, convection: str) -> Scene:
             raise BadInput(f"scene {base.name}: cannot derive the ladder (no line '{old}' in its TOML)")
         text = text.replace(old, new, 1)
     lines = [line for line in text.splitlines() if not line.strip().startswith("convection")]
-    solver_at = lines.index("[solver]")
+    if "[solver]" not in (line.strip() for line in lines):
+        lines.append("[solver]")  # the table is optional in a scene
+    solver_at = [line.strip() for line in lines].index("[solver]")
     lines.insert(solver_at + 1, f'convection = "{convection}"')
     return parse_scene("\n".join(lines) + "\n", origin=f"{base.name} ladder rung {nx}x{nz} {convection}")
 
@@ -98,11 +101,6 @@ def coarsened(fine: np.ndarray, factor: int) -> np.ndarray:
     """Conservative average of (nz, nx) cells onto the grid ``factor`` times coarser."""
     nz, nx = fine.shape
     return fine.reshape(nz // factor, factor, nx // factor, factor).mean(axis=(1, 3))
-
-
-def l2_relative(estimate: np.ndarray, truth: np.ndarray) -> float:
-    """SPEC section 5: sqrt(mean((y_hat - y)^2)) / sqrt(mean(y^2))."""
-    return float(np.sqrt(np.mean((estimate - truth) ** 2)) / np.sqrt(np.mean(truth ** 2)))
 
 
 def centreline_value(dataset, name: str, height: float) -> float:
@@ -153,7 +151,7 @@ def tabulate(rungs: list[Rung]) -> tuple[list[dict], dict]:
                "centre_eps_s_075": centreline_value(dataset, "eps_s", PROBE_HEIGHT),
                "against": f"{finest[0]}x{finest[1]} {finest[2]}"}
         for name in COMPARED:
-            row[f"l2_{name}"] = l2_relative(dataset[name].values, coarsened(truth[name].values, factor))
+            row[f"l2_{name}"] = l2_relative_error(dataset[name].values, coarsened(truth[name].values, factor))
         rows.append(row)
     convergence = {}
     for scheme in sorted({row["convection"] for row in rows}):

@@ -39,6 +39,16 @@ def test_a_rung_is_the_scene_on_another_grid_with_another_scheme():
     assert scene.material == load_scene("pipe").material and scene.effects == load_scene("pipe").effects
 
 
+def test_a_rung_of_a_scene_without_a_solver_table(tmp_path):
+    text = "\n".join(line for line in load_scene("pipe_tiny").source_text.splitlines()
+                     if not line.startswith(("[solver]", "dt_", "tolerance", "max_sweeps", "checkpoint_",
+                                             "convection")))
+    path = tmp_path / "bare.toml"
+    path.write_text(text)
+    scene = cfd_cost.rung_scene(load_scene(path), 40, 280, "van_leer")
+    assert scene.solver.convection == "van_leer" and scene.grid.nx == 40
+
+
 def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
     """pipe_tiny's grid with both schemes (about 15 s): van Leer is its own truth (L2
     0); upwind differs; a second call runs nothing."""
