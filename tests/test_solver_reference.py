@@ -69,3 +69,34 @@ def test_grid_convergence_trend():
     coarse_change = np.abs(values[1] - values[0])
     fine_change = np.abs(values[2] - values[1])
     assert np.all(fine_change < coarse_change), values
+
+
+@pytest.mark.slow
+def test_second_order_converges_faster_with_the_grid_than_upwind():
+    """Observed order of the centreline eps_s at z = 0.75 m on 20x140 / 40x280 / 80x560:
+    above 1.3 for van Leer, and above upwind's. The 80 x 560 van Leer field is the
+    committed reference; the upwind one is run here (about 8 minutes)."""
+    import dataclasses
+    import math
+
+    if not REFERENCE.is_file():
+        pytest.skip("the 80 x 560 reference is not built")
+
+    def centre_at_075(mean, z):
+        return _centre(mean["eps_s"])[int(np.argmin(np.abs(z - 0.75)))]
+
+    values = {"van_leer": [], "upwind": []}
+    for name in ("pipe_tiny", "pipe_coarse", "pipe"):
+        base = load_scene(name)
+        for convection in values:
+            if name == "pipe" and convection == "van_leer":
+                dataset = io.read_field(REFERENCE)
+                assert dataset.attrs["convection_scheme"] == "van_leer"
+                values[convection].append(centre_at_075({"eps_s": dataset["eps_s"].values}, dataset["z"].values))
+                continue
+            scene = dataclasses.replace(base, solver=dataclasses.replace(base.solver, convection=convection))
+            values[convection].append(centre_at_075(solver.run(scene).mean, scene.z_centres))
+    order = {scheme: math.log2(abs(v[0] - v[1]) / abs(v[1] - v[2])) for scheme, v in values.items()}
+    print("centreline eps at z = 0.75 m:", values, "observed order:", order)
+    assert order["van_leer"] > 1.3
+    assert order["van_leer"] > order["upwind"]
