@@ -17,7 +17,7 @@ from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 3
+REPORT_VERSION = 4
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -140,6 +140,27 @@ def score_tables(probes: str, scores: dict) -> list[str]:
     return lines
 
 
+def validation_lines(probes: str, scores: dict, validation: dict | None) -> list[str]:
+    """When the full-field L2 first reached the paper's figure, and the held-out probe
+    errors of ``validation.json`` (what a user without the reference can see)."""
+    reached = scores.get("time_to_paper_s") or {}
+    paper = PAPER_FULL_FIELD.get(probes, {})
+    lines = []
+    if paper:
+        lines += ["Training wall time at which the full-field L2 first reached the paper's figure "
+                  "(`time_to_paper_s`; never: not within the budget):", "",
+                  "| `u_z` | `eps_s` | `theta_s` |", "|---|---|---|",
+                  "| " + " | ".join("never" if reached.get(name) is None else _seconds(reached[name])
+                                   for name in ("u_z", "eps_s", "theta_s")) + " |", ""]
+    if validation is not None:
+        split, held = validation["split"], validation["held_out_l2"]
+        lines += [f"Held-out probe validation (`validation.json`): a second PINN trained on {split['fit']} "
+                  f"probes, scored at the {split['held_out']} held out (no reference field enters it):", "",
+                  "| " + " | ".join(f"`{name}`" for name in held) + " |", "|" + "---|" * len(held),
+                  "| " + " | ".join(_number(value) for value in held.values()) + " |", ""]
+    return lines
+
+
 def render_report(case, strategies: list[str]) -> str:
     """The Markdown text of ``<case>/report.md``."""
     lines = [
@@ -159,6 +180,8 @@ def render_report(case, strategies: list[str]) -> str:
         lines += [f"## `{probes}`", "", "What was run:", ""]
         lines += run_table(case, probes)
         lines += [""] + score_tables(probes, scores) + [""]
+        validation = json.loads(member.validation_path.read_text()) if member.validation_path.is_file() else None
+        lines += validation_lines(probes, scores, validation)
         manifest = member.figures_dir / "manifest.json"
         present = json.loads(manifest.read_text()).get("figures", []) if manifest.is_file() else []
         for name, caption in FIGURE_CAPTIONS:

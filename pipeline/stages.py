@@ -460,6 +460,7 @@ def stage_report(case: Case) -> bool:
         manifest = member.figures_dir / "manifest.json"
         parts.append([probes, io.file_sha256(member.scores_path),
                       io.file_sha256(manifest) if manifest.is_file() else None,
+                      io.file_sha256(member.validation_path) if member.validation_path.is_file() else None,
                       # what ran and when, not the remembered checks, which change without a run
                       io.settings_sha256(stages=_read_log(member).get("stages", {}))])
     key = io.settings_sha256(stage="report", parts=parts, version=report.REPORT_VERSION)

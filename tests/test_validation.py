@@ -69,6 +69,9 @@ def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, ca
     assert set(result["held_out_l2"]) == set(validation.QUANTITIES)
     assert all(np.isfinite(v) and v > 0 for v in result["held_out_l2"].values())
     assert result["iterations"] == 10
+    report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert f"Held-out probe validation (`validation.json`): a second PINN trained on {count - round(count / 8)}" in report
+    assert "| `u_z` | `eps_s` | `theta_s` |" in report  # the time-to-paper row (never, in 10 steps)
     capsys.readouterr()
     assert main(["run", "all", *out, "--validate"]) == 0
     assert "validate  up to date" in capsys.readouterr().out
