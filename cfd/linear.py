@@ -20,8 +20,8 @@ vanishes into the scheme as the solver's sweeps converge.
 
 :class:`FipyBackend` builds this once as FiPy terms (``ImplicitSourceTerm`` +
 ``UpwindConvectionTerm`` [+ the explicit limited correction, FiPy's
-``VanLeerConvectionTerm`` machinery, on the old value] == ``DiffusionTerm`` + source, coefficients as FiPy variables
-whose values are reset each sweep) and solves with FiPy. :class:`DirectBackend`
+``VanLeerConvectionTerm`` machinery, on the old value] == ``DiffusionTerm`` + source,
+coefficients as FiPy variables whose values are reset each sweep) and solves with FiPy. :class:`DirectBackend`
 assembles the same five-point matrix with numpy in a few milliseconds and factorises it
 with SuperLU; the tests check that both give the same solution to round-off. The
 direct backend exists because FiPy's Python-level assembly costs about twice the
@@ -250,8 +250,6 @@ class FipyBackend:
             # exterior faces both are zero (0/0), which it then ignores.
             self.equation[name].solve(var=var, solver=self._solver(tolerance=FIPY_TOLERANCE), **explicit)
         return np.array(var.value).reshape(self.nz, self.nx)
-
-
 
 
 #: Residual tolerance of FiPy's LU solver, relative to the right-hand side. FiPy's

@@ -47,11 +47,10 @@ def equation_balance(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray]
     balance = finite_difference_residuals(x, z, {name: fields[name] for name in PRIMARY_FIELDS}, scene,
                                           terms=True)
     mass = sum(balance["mass"].values())
-    carried = {"mass": None, "momentum_x": fields["u_x"] * mass, "momentum_z": fields["u_z"] * mass,
+    carried = {"momentum_x": fields["u_x"] * mass, "momentum_z": fields["u_z"] * mass,
                "energy": 1.5 * fields["theta_s"] * mass}
     for equation, share in carried.items():
-        if share is not None:
-            balance[equation]["carried_mass_imbalance"] = -share
+        balance[equation]["carried_mass_imbalance"] = -share
     return balance
 
 

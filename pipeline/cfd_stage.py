@@ -20,6 +20,7 @@ from cfd import solver
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pipeline import io
+from pipeline.progress import LogLines, eta_text, on_terminal
 
 #: The attribute that names the solver version a reference was made with.
 SOLVER_VERSION_ATTR = "cfd_solver_version"
@@ -97,8 +98,6 @@ class _ProgressBar:
     tqdm bar on a terminal, a line every 30 s in a log (:mod:`pipeline.progress`)."""
 
     def __init__(self, scene: Scene, start: float, enabled: bool):
-        from pipeline.progress import LogLines, on_terminal
-
         self.bar = self.lines = None
         self.end, self.start = scene.time.end, start
         if enabled and on_terminal():
@@ -113,8 +112,6 @@ class _ProgressBar:
 
     def __call__(self, info: dict) -> None:
         if self.lines is not None and "rejected" not in info:
-            from pipeline.progress import eta_text
-
             self.lines.maybe(lambda: (
                 f"t = {info['t']:.4f} / {self.end:g} s, dt = {info['dt']:.2e} s, step {info['step']}, "
                 f"sweeps {info['sweeps']}, change {info['change']:.1e}, ETA "

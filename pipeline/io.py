@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import glob
 import hashlib
 import json
 import os
@@ -165,7 +166,7 @@ def remove_orphaned_temporaries(path: Path) -> list[Path]:
     """Remove the temporaries of ``path`` (``.<name>.<pid>.<random>.tmp``) whose writing
     process no longer exists on this machine; returns what was removed."""
     removed = []
-    for candidate in path.parent.glob(f".{glob_escape(path.name)}.*.tmp"):
+    for candidate in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
         middle = candidate.name[len(path.name) + 2: -len(".tmp")]
         pid_text = middle.split(".", 1)[0]
         if not pid_text.isdigit() or _process_alive(int(pid_text)):
@@ -173,10 +174,6 @@ def remove_orphaned_temporaries(path: Path) -> list[Path]:
         candidate.unlink(missing_ok=True)
         removed.append(candidate)
     return removed
-
-
-def glob_escape(name: str) -> str:
-    return re.sub(r"([*?\[])", r"[\1]", name)
 
 
 def _process_alive(pid: int) -> bool:
@@ -190,9 +187,9 @@ def _process_alive(pid: int) -> bool:
 
 
 def netcdf_encoding(dataset: xr.Dataset) -> dict[str, dict]:
-    """How each variable is stored: floating data variables deflated (zlib level 4
-    with the shuffle filter; the pipe reference shrinks from 5.4 MB to about a third),
-    and no ``_FillValue`` on coordinates, which CF 1.10 section 2.5.1 forbids there
+    """How each variable is stored: numeric data variables deflated (zlib level 4
+    with the shuffle filter; float64 fields compress little: the pipe reference is
+    4.2 MB against 5.4 MB), and no ``_FillValue`` on coordinates, which CF 1.10 section 2.5.1 forbids there
     (xarray adds one to float variables unless told not to)."""
     encoding: dict[str, dict] = {}
     for name, variable in dataset.variables.items():

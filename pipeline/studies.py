@@ -141,9 +141,10 @@ def _spread(values: list[float | None]) -> tuple[float | None, float | None, flo
 
 def sparsity(args: argparse.Namespace) -> int:
     case = stages.case_from_args(args)
-    seeds = list(range(int(getattr(args, "seeds", 1) or 1)))
-    if not seeds:
-        raise BadInput("--seeds must be at least 1")
+    count = int(getattr(args, "seeds", 1))
+    if count < 1:
+        raise BadInput(f"--seeds {count}: must be at least 1")
+    seeds = list(range(count))
     noises = parse_noise(getattr(args, "noise_levels", None))
     cases = [(probes, seed, noise) for noise in noises for probes in STRATEGIES for seed in seeds]
     run_cases(args, case, cases)
