@@ -31,14 +31,17 @@ def face_vector(z_faces: np.ndarray, x_faces: np.ndarray) -> np.ndarray:
     return vector
 
 
-def x_face_average(cell: np.ndarray, wall_value: float | None = None) -> np.ndarray:
+def x_face_average(cell: np.ndarray, wall_value=None) -> np.ndarray:
     """Cell values to x-faces: the mean of the two neighbours inside, ``wall_value``
-    (Dirichlet) or the adjacent cell value (zero normal gradient) on the walls."""
+    (Dirichlet: one number, or a pair (left, right) of numbers or arrays along z) or
+    the adjacent cell value (zero normal gradient) on the walls."""
     nz, nx = cell.shape
     faces = np.empty((nz, nx + 1))
     faces[:, 1:-1] = 0.5 * (cell[:, :-1] + cell[:, 1:])
     if wall_value is None:
         faces[:, 0], faces[:, -1] = cell[:, 0], cell[:, -1]
+    elif isinstance(wall_value, tuple):
+        faces[:, 0], faces[:, -1] = wall_value
     else:
         faces[:, 0] = faces[:, -1] = wall_value
     return faces

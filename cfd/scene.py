@@ -1,7 +1,9 @@
 """Scenes: one frozen, validated description of a granular-flow case.
 
 A scene is a TOML file (SPEC section 2) with the tables ``[geometry]``, ``[grid]``,
-``[material]``, ``[inlet]``, ``[walls]``, ``[time]``, ``[solver]`` and ``[effects]``.
+``[material]``, ``[inlet]``, ``[walls]``, ``[time]``, ``[solver]`` and ``[effects]``,
+and optionally ``[friction]`` (the parameters of ``effects.frictional_stress``) and
+``[expect]`` (the outcome a case is known to have, which the stability suite asserts).
 All quantities are SI: metres, seconds, kg m-3, m s-1, m2 s-2.
 
 Coordinates: ``x`` in [-width/2, width/2] across the channel, ``z`` in [0, height]
@@ -77,12 +79,19 @@ class Inlet:
 class Walls:
     """Wall conditions at x = +-width/2.
 
-    ``velocity``: "no-slip" (u = 0) or "free-slip" (u_x = 0, zero shear).
-    ``theta``: "adiabatic" (zero normal gradient of Theta_s).
+    ``velocity``: "no-slip" (u = 0), "free-slip" (u_x = 0, zero shear) or
+    "johnson-jackson" (u_x = 0 and the partial-slip shear stress of Johnson and
+    Jackson 1987, set by ``specularity``, the fraction of collisions that transfer
+    tangential momentum: 0 is free slip, and no slip is its limit as the wall
+    coefficient grows). ``theta``: "adiabatic" (zero normal gradient of Theta_s) or
+    "johnson-jackson" (the granular-energy flux of Johnson and Jackson 1987: heating by
+    the slip, dissipation by inelastic wall collisions with ``material.wall_restitution``).
+    See :func:`cfd.closures.wall_slip_coefficient` and :func:`cfd.closures.wall_dissipation`.
     """
 
     velocity: str = "no-slip"
     theta: str = "adiabatic"
+    specularity: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -103,7 +112,12 @@ class SolverSettings:
     ``max_sweeps`` the sweeps allowed before a step is cut and retried,
     ``checkpoint_seconds`` the wall time between checkpoints, ``convection`` the
     face-value rule of every convected quantity (:data:`cfd.faces.CONVECTION_SCHEMES`:
-    "upwind", first order, or the limited second-order "van_leer", "minmod", "mc").
+    "upwind", first order, or the limited second-order "van_leer", "minmod", "mc"),
+    ``theta_relaxation`` the fraction of each sweep's change of Theta_s that is kept
+    (1: none). Dense, shear-heated wall cells next to the inlet can make Theta_s
+    oscillate from sweep to sweep (an odd-even mode along the wall that decays by
+    about 0.9 a sweep, measured on stability_dense_inlet at t = 0.5 s); 0.7 makes
+    it converge in 3 sweeps there. Only scenes that measured the need set it.
     """
 
     dt_initial: float = 1e-3
@@ -113,6 +127,38 @@ class SolverSettings:
     max_sweeps: int = 8
     checkpoint_seconds: float = 120.0
     convection: str = "upwind"
+    theta_relaxation: float = 1.0
+
+
+@dataclass(frozen=True)
+class Friction:
+    """The frictional (plastic) stress of dense regions, used when
+    ``effects.frictional_stress`` is on (:func:`cfd.closures.frictional_pressure`,
+    :func:`cfd.closures.frictional_viscosity`).
+
+    ``model``: the plastic pressure, "johnson-jackson" (Johnson, Jackson and Pollack
+    1990: Fr (eps - eps_min)^2 / (eps_max - eps)^5, Fr = 0.05 Pa, which diverges at
+    packing) or "schaeffer" (MFIX's and OpenFOAM's Schaeffer model: 1e24 Pa
+    (eps - eps_min)^10); the viscosity is Schaeffer's (1987) in both.
+    ``angle``: the angle of internal friction phi (degrees). ``eps_min``: the solid
+    fraction where friction sets in. ``viscosity_max``: the frictional viscosity's
+    ceiling (Pa s), reached where the flow does not shear.
+    """
+
+    model: str = "johnson-jackson"
+    angle: float = 28.5
+    eps_min: float = 0.5
+    viscosity_max: float = 1.0e3
+
+
+@dataclass(frozen=True)
+class Expect:
+    """What a case is known to do, stated by the scene and asserted by the stability
+    suite: ``outcome`` "finishes" (a bounded, valid field at ``time.end``) or "jams"
+    (a :class:`cfd.errors.PhysicalJam`, and no file); ``reason`` says why."""
+
+    outcome: str = ""
+    reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -124,7 +170,9 @@ class Effects:
     the collisional pressure p_col (paper eq. 7). ``bulk_viscosity``: the
     lambda_s (div u) I part of the stress (paper eq. 3, eq. 9). ``conduction``: the
     div(k_s grad Theta) flux (paper eqs. 10-11). ``dissipation``: the collisional
-    sink gamma_s (paper eq. 12).
+    sink gamma_s (paper eq. 12). ``frictional_stress``: the plastic pressure and
+    viscosity of :class:`Friction`, added to the kinetic-collisional stress (not in
+    the paper; for dense cases).
     """
 
     gravity: tuple[float, float] = (0.0, 0.0)
@@ -132,6 +180,7 @@ class Effects:
     bulk_viscosity: bool = True
     conduction: bool = True
     dissipation: bool = True
+    frictional_stress: bool = False
 
     @property
     def has_gravity(self) -> bool:
@@ -157,6 +206,8 @@ class Scene:
     time: TimeWindow
     solver: SolverSettings
     effects: Effects
+    friction: Friction = field(default_factory=Friction)
+    expect: Expect = field(default_factory=Expect)
     source_text: str = field(default="", repr=False, compare=False)
 
     @property
@@ -192,10 +243,14 @@ _TABLES: dict[str, type] = {
     "time": TimeWindow,
     "solver": SolverSettings,
     "effects": Effects,
+    "friction": Friction,
+    "expect": Expect,
 }
-_OPTIONAL_TABLES = {"walls", "solver", "effects"}
-_WALL_VELOCITY = ("no-slip", "free-slip")
-_WALL_THETA = ("adiabatic",)
+_OPTIONAL_TABLES = {"walls", "solver", "effects", "friction", "expect"}
+_WALL_VELOCITY = ("no-slip", "free-slip", "johnson-jackson")
+_WALL_THETA = ("adiabatic", "johnson-jackson")
+FRICTION_MODELS = ("johnson-jackson", "schaeffer")
+OUTCOMES = ("finishes", "jams")
 
 
 def builtin_scene_names() -> list[str]:
@@ -356,6 +411,19 @@ def _validate(scene: Scene, origin: str) -> None:
         fail("walls.velocity", f"must be one of {list(_WALL_VELOCITY)}, got {scene.walls.velocity!r}")
     if scene.walls.theta not in _WALL_THETA:
         fail("walls.theta", f"must be one of {list(_WALL_THETA)}, got {scene.walls.theta!r}")
+    if not 0.0 <= scene.walls.specularity <= 1.0:
+        fail("walls.specularity", f"must lie in [0, 1], got {scene.walls.specularity}")
+    friction = scene.friction
+    if friction.model not in FRICTION_MODELS:
+        fail("friction.model", f"must be one of {list(FRICTION_MODELS)}, got {friction.model!r}")
+    if not 0.0 < friction.angle < 90.0:
+        fail("friction.angle", f"must lie in (0, 90) degrees, got {friction.angle}")
+    if not 0.0 < friction.eps_min < material.eps_max:
+        fail("friction.eps_min", f"must lie in (0, eps_max = {material.eps_max}), got {friction.eps_min}")
+    if not friction.viscosity_max > 0.0:
+        fail("friction.viscosity_max", f"must be positive, got {friction.viscosity_max}")
+    if scene.expect.outcome and scene.expect.outcome not in OUTCOMES:
+        fail("expect.outcome", f"must be one of {list(OUTCOMES)}, got {scene.expect.outcome!r}")
     window = scene.time
     if not 0.0 <= window.average_start < window.average_end <= window.end:
         fail("time", f"averaging window [{window.average_start}, {window.average_end}] must lie "
@@ -363,6 +431,8 @@ def _validate(scene: Scene, origin: str) -> None:
     solver = scene.solver
     if solver.convection not in CONVECTION_SCHEMES:
         fail("solver.convection", f"must be one of {list(CONVECTION_SCHEMES)}, got {solver.convection!r}")
+    if not 0.0 < solver.theta_relaxation <= 1.0:
+        fail("solver.theta_relaxation", f"must lie in (0, 1], got {solver.theta_relaxation}")
     if not solver.dt_min <= solver.dt_initial <= solver.dt_max:
         fail("solver.dt_initial", f"must lie in [dt_min, dt_max] = [{solver.dt_min}, {solver.dt_max}], "
                                   f"got {solver.dt_initial}")

@@ -45,10 +45,24 @@ correction:
 
 The step is accepted when the sweep-to-sweep change of every unknown falls below
 ``scene.solver.tolerance``; the step size grows while that happens in few sweeps and
-is halved, and the step retried, when it does not or when a guard trips.
+is halved, and the step retried, when it does not or when a guard trips. The first
+step is ``scene.solver.dt_initial`` as given (the file records it as
+``dt_first_attempt_s``, and every rejection in ``steps_rejected``): the solver never
+replaces a requested step silently. A run that cannot go on raises
+:class:`cfd.errors.SolverFailure`, or :class:`cfd.errors.PhysicalJam` when the scene's
+physics explains the stop (:func:`climb_limit`).
+
+Beyond the paper, where a scene asks for them: the frictional stress of dense regions
+(``effects.frictional_stress``: the plastic pressure p_f joins p_s in the momentum
+equations, so its steep slope dp_f/deps enters the solids-fraction correction of step 2
+and holds eps_s below packing implicitly; Schaeffer's viscosity mu_f of the latest
+iterate's strain rate joins mu_s in tau_s; neither does work on Theta), and
+Johnson-Jackson walls (the partial-slip stress as an implicit wall sink of the u_z
+equation, the wall's slip heating and collisional loss in the Theta equation).
 
 Boundaries (SPEC section 2): the inlet (z = 0) fixes eps_s, u and Theta; the walls
-(x = +-W/2) are no-slip (or free-slip) and adiabatic; the outlet (z = H) is a free
+(x = +-W/2) are no-slip (or free-slip, or Johnson-Jackson partial slip) and adiabatic
+(or Johnson-Jackson); the outlet (z = H) is a free
 outflow: every unknown has zero normal gradient there and the convective flux leaves
 with the cell value. FiPy's convection terms see zero coefficients on every exterior
 face; the inflow and the outflow are added here explicitly, so that nothing depends on
@@ -70,12 +84,12 @@ import numpy as np
 
 from cfd import closures
 from cfd import faces as fc
-from cfd.errors import SolverFailure
+from cfd.errors import PhysicalJam, SolverFailure
 from cfd.linear import DirectBackend, Dirichlet, Equation, FipyBackend, single_threaded_blas
 from cfd.scene import Scene
 
 #: Bumped whenever a change alters the numbers a run produces.
-SOLVER_VERSION = "2"
+SOLVER_VERSION = "3"
 
 PRIMARY = ("eps_s", "u_x", "u_z", "theta_s")
 
@@ -91,8 +105,12 @@ DT_GROWTH = 1.25
 DT_CUT = 0.5
 #: Sweeps always done per step, so that a step's convergence is measured, not assumed.
 MIN_SWEEPS = 2
-#: From this sweep on, two growing changes in a row abort the step.
+#: From this sweep on, two growing changes in a row abort the step, when the change is
+#: also above DIVERGENCE_FACTOR times the tolerance: just above it, a change that
+#: wavers (1.12e-4 -> 1.15e-4 at a tolerance of 1e-4, on the dense and the
+#: gravity stability cases) is a sweep iteration settling, not diverging.
 DIVERGENCE_SWEEPS = 3
+DIVERGENCE_FACTOR = 10.0
 #: After a rejected step, dt stays below this fraction of the rejected dt until
 #: CEILING_RELEASE_STEPS steps have converged at the ceiling; then the ceiling grows.
 CEILING_FRACTION = 0.8
@@ -182,16 +200,22 @@ def assembled_terms(scene: Scene) -> tuple[str, ...]:
              "momentum: transient", "momentum: convection", "momentum: kinetic pressure"]
     if effects.collisional_stress:
         terms.append("momentum: collisional pressure")
+    if effects.frictional_stress:
+        terms.append(f"momentum: frictional stress ({scene.friction.model} pressure, Schaeffer viscosity)")
     terms.append("momentum: shear stress")
     if effects.bulk_viscosity:
         terms.append("momentum: bulk viscosity")
     if effects.has_gravity:
         terms.append("momentum: gravity")
+    if scene.walls.velocity == "johnson-jackson":
+        terms.append(f"momentum: Johnson-Jackson wall slip (specularity {scene.walls.specularity:g})")
     terms += ["energy: transient", "energy: convection", "energy: pressure work", "energy: viscous heating"]
     if effects.conduction:
         terms.append("energy: conduction")
     if effects.dissipation:
         terms.append("energy: dissipation")
+    if scene.walls.theta == "johnson-jackson":
+        terms.append("energy: Johnson-Jackson wall flux")
     return tuple(terms)
 
 
@@ -260,11 +284,20 @@ def linearise_energy_sources(heating: np.ndarray, dissipated: np.ndarray, theta:
     return slope, np.maximum(source, 0.0)
 
 
-def stable_initial_step(scene: Scene) -> float:
-    """The convective limit dt <= min(dx, dz) / |u_in| on the first step (a cold start
-    with a far longer step has no converged sweep to grow from)."""
-    speed = max(abs(scene.inlet.u_z), abs(scene.inlet.u_x), 1e-12)
-    return min(scene.solver.dt_initial, min(scene.dx, scene.dz) / speed)
+def climb_limit(scene: Scene) -> str | None:
+    """Why the scene's flow cannot reach the outlet, when gravity forbids it: solids
+    entering at u_in against gravity g rise at most u_in^2 / (2 g) ballistically, and
+    when that is short of the channel they fall back and pile up at the inlet. None
+    when gravity does not oppose the flow or the climb clears the channel."""
+    g_against = -scene.effects.gravity[1]
+    if g_against <= 0.0:
+        return None
+    climb = scene.inlet.u_z ** 2 / (2.0 * g_against)
+    if climb >= scene.geometry.height:
+        return None
+    return (f"solids entering at u_z = {scene.inlet.u_z:g} m/s against gravity {g_against:g} m s-2 climb "
+            f"at most u^2 / 2g = {climb:.3g} m, short of the channel height {scene.geometry.height:g} m, "
+            f"so they fall back and pile up at the inlet")
 
 
 # --------------------------------------------------------------------------- solver
@@ -289,6 +322,8 @@ class KTGFSolver:
         self.mesh = Grid2D(dx=self.dx, dy=self.dz, nx=nx, ny=nz) + ((-0.5 * scene.geometry.width,), (0.0,))
         inlet = scene.inlet
         no_slip = scene.walls.velocity == "no-slip"
+        self.slip_walls = scene.walls.velocity == "johnson-jackson"
+        self.wall_energy_flux = scene.walls.theta == "johnson-jackson"
         dirichlet = {
             "u_x": Dirichlet(inlet=inlet.u_x, walls=0.0),
             "u_z": Dirichlet(inlet=inlet.u_z, walls=0.0 if no_slip else None),
@@ -313,8 +348,52 @@ class KTGFSolver:
         guard_finite(name, values)
         return values
 
-    def pressure(self, eps_s, theta_s):
+    def kinetic_collisional_pressure(self, eps_s, theta_s):
+        """p_kin [+ p_col]: the pressure of the kinetic theory, which does work on Theta."""
         return closures.solids_pressure(eps_s, theta_s, self.scene.material, self.scene.effects)
+
+    def pressure(self, eps_s, theta_s):
+        """The pressure the momentum equations see: kinetic-collisional [+ frictional]."""
+        pressure = self.kinetic_collisional_pressure(eps_s, theta_s)
+        if self.scene.effects.frictional_stress:
+            pressure = pressure + closures.frictional_pressure(eps_s, self.scene.friction, self.scene.material)
+        return pressure
+
+    def frictional_viscosity(self, eps_s, dux_dx, dux_dz, duz_dx, duz_dz):
+        """Schaeffer's mu_f of the current iterate's strain rate (zero when off)."""
+        if not self.scene.effects.frictional_stress:
+            return np.zeros_like(eps_s)
+        invariant = closures.strain_rate_invariant(dux_dx, dux_dz, duz_dx, duz_dz)
+        return closures.frictional_viscosity(eps_s, invariant, self.scene.friction, self.scene.material)
+
+    def wall_slip(self, eps, theta):
+        """The Johnson-Jackson coefficient C (kg m-2 s-1) of the wall cells, as a pair
+        (left, right) of arrays along z, or None for no-slip and free-slip walls."""
+        if not self.slip_walls:
+            return None
+        material, specularity = self.scene.material, self.scene.walls.specularity
+        return tuple(closures.wall_slip_coefficient(eps[:, column], theta[:, column], material, specularity)
+                     for column in (0, -1))
+
+    def wall_ratio(self, slip, mu):
+        """Per wall, u_w / u_P = (2 mu / dx) / (2 mu / dx + C) of the partial slip, where
+        the viscous flux across the half cell, 2 mu (u_P - u_w) / dx, equals the wall
+        stress C u_w: 1 for C = 0 (free slip), 0 as C -> inf (no slip)."""
+        half = 0.5 * self.dx
+        return tuple(m / (m + c * half) for c, m in zip(slip, (mu[:, 0], mu[:, -1])))
+
+    def wall_conductance(self, slip, mu):
+        """Per wall cell, the series conductance G = C u_w / u_P = 1 / (1/C + (dx/2)/mu)
+        (kg m-2 s-1): the wall shear stress is G u_P. C = 0 gives G = 0 (free slip),
+        C -> inf gives 2 mu / dx, the no-slip wall's half-cell viscous conductance."""
+        return tuple(c * ratio for c, ratio in zip(slip, self.wall_ratio(slip, mu)))
+
+    def wall_velocity(self, u_z, slip, mu):
+        """u_z on the walls: 0 (no-slip), the adjacent cells (free-slip, via None) or
+        the partial-slip value u_P u_w / u_P (:meth:`wall_ratio`)."""
+        if slip is None:
+            return 0.0 if self.scene.walls.velocity == "no-slip" else None
+        return tuple(u_z[:, column] * ratio for column, ratio in zip((0, -1), self.wall_ratio(slip, mu)))
 
     def pressure_slope(self, eps_s, theta_s):
         """dp_s/deps_s at fixed Theta, a central difference of the shared closure."""
@@ -361,13 +440,15 @@ class KTGFSolver:
         rho, dx, dz = self.rho, self.dx, self.dz
         inlet = scene.inlet
         tolerance, max_sweeps = scene.solver.tolerance, scene.solver.max_sweeps
+        relax_theta = scene.solver.theta_relaxation
         eps_n, theta_n = old["eps_s"], old["theta_s"]
         ux_n, uz_n = old["u_x"], old["u_z"]
         new = {k: v.copy() for k, v in old.items()}
         inlet_flux = rho * inlet.eps_s * inlet.u_z  # kg m-2 s-1 through each inlet face
         inlet_speed = max(abs(inlet.u_z), abs(inlet.u_x))
         no_slip = scene.walls.velocity == "no-slip"
-        wall_uz = 0.0 if no_slip else None
+        # d(u_z)/dz along the wall: zero on a no-slip wall, the wall cell's otherwise
+        wall_duz_dz = 0.0 if no_slip else None
         gravity_x, gravity_z = effects.gravity
         # inflow per volume through the inlet faces (exterior: not in the face fluxes)
         inflow_rate = np.zeros_like(eps_n)
@@ -380,9 +461,15 @@ class KTGFSolver:
         for sweep in range(1, max_sweeps + 1):
             eps, ux, uz, theta = new["eps_s"], new["u_x"], new["u_z"], new["theta_s"]
             previous = {k: v.copy() for k, v in new.items()}
-            mu = closures.shear_viscosity(eps, theta, material)
+            mu_kinetic = closures.shear_viscosity(eps, theta, material)
             lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
             p = self.pressure(eps, theta)
+            # the frictional viscosity and the wall slip from the latest iterate
+            slip = self.wall_slip(eps, theta)
+            wall_uz = self.wall_velocity(uz, slip, mu if sweep > 1 else mu_kinetic)
+            dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
+            duz_dx, duz_dz = self._velocity_gradient(uz, inlet.u_z, wall=wall_uz)
+            mu = mu_kinetic + self.frictional_viscosity(eps, dux_dx, dux_dz, duz_dx, duz_dz)
 
             # ---- momentum, implicit in u, mass-consistent: div(F u) - u div F
             inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
@@ -397,11 +484,12 @@ class KTGFSolver:
             mu_xf, mu_zf = fc.x_face_average(mu), fc.z_face_average(mu)
             normal_xf, normal_zf = fc.x_face_average(normal), fc.z_face_average(normal)
             grad_px, grad_pz = fc.gradient(fc.x_face_average(p), fc.z_face_average(p), dx, dz)
-            dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
-            duz_dx, duz_dz = self._velocity_gradient(uz, inlet.u_z, wall=wall_uz)
             cross = lam - 2.0 / 3.0 * mu
+            if slip is not None:
+                # d(u_w)/dz along a partial-slip wall: the wall cell's, scaled as u_w / u_P
+                wall_duz_dz = self.wall_velocity(duz_dz, slip, mu)
             # cross stresses: d/dx(cross duz/dz) + d/dz(mu duz/dx) in x, mirrored in z
-            tx_x = fc.x_face_average(cross) * fc.x_face_average(duz_dz, wall_value=wall_uz)
+            tx_x = fc.x_face_average(cross) * fc.x_face_average(duz_dz, wall_value=wall_duz_dz)
             tx_z = mu_zf * _z_face_cross(duz_dx)
             tz_z = fc.z_face_average(cross) * _z_face_cross(dux_dx)
             tz_x = mu_xf * fc.x_face_average(dux_dz, wall_value=0.0)
@@ -412,9 +500,15 @@ class KTGFSolver:
             if effects.has_gravity:
                 source_x = source_x + rho * eps * gravity_x
                 source_z = source_z + rho * eps * gravity_z
+            diagonal_z = momentum_diagonal
+            if slip is not None:
+                # the partial-slip wall shear G u_P, implicit, on the wall cells
+                diagonal_z = momentum_diagonal.copy()
+                for column, conductance in zip((0, -1), self.wall_conductance(slip, mu)):
+                    diagonal_z[:, column] += conductance / dx
             ux = self._solve("u_x", Equation(momentum_diagonal, source_x, interior_x, interior_z,
                                              normal_xf, mu_zf), ux)
-            uz = self._solve("u_z", Equation(momentum_diagonal, source_z, interior_x, interior_z,
+            uz = self._solve("u_z", Equation(diagonal_z, source_z, interior_x, interior_z,
                                              mu_xf, normal_zf), uz)
             guard_velocity("u_x", ux, inlet_speed)
             guard_velocity("u_z", uz, inlet_speed)
@@ -424,8 +518,9 @@ class KTGFSolver:
             ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
             slope = self.pressure_slope(eps, theta)
             # Theta follows a compression (3/2 rho eps dTh = (p/eps) deps), so the
-            # pressure a change of eps brings is the adiabatic one, not the isothermal
-            p_now = self.pressure(eps, theta)
+            # kinetic pressure a change of eps brings is the adiabatic one, not the
+            # isothermal (the frictional pressure does not depend on Theta)
+            p_now = self.kinetic_collisional_pressure(eps, theta)
             slope = slope + (p_now / theta) * 2.0 * p_now / (3.0 * rho * np.maximum(eps, 1e-6) ** 2)
             d_x = rho * fc.x_face_average(inverse_diagonal) * fc.x_face_average(eps * slope)
             d_z = rho * fc.z_face_average(inverse_diagonal) * fc.z_face_average(eps * slope)
@@ -448,26 +543,30 @@ class KTGFSolver:
             uz = uz - inverse_diagonal * shift_z
             eps = eps_new
 
-            # ---- granular energy, implicit in Theta
-            mu = closures.shear_viscosity(eps, theta, material)
+            # ---- granular energy, implicit in Theta; the frictional stress does no
+            # work on it (cfd.closures.frictional_viscosity)
+            mu_heat = closures.shear_viscosity(eps, theta, material)
             lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
-            p = self.pressure(eps, theta)
-            p_hat = p / theta
-            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            p_hat = self.kinetic_collisional_pressure(eps, theta) / theta
+            ux_f, uz_f = self.velocity_faces(ux, uz, self.pressure(eps, theta), inverse_diagonal)
             flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
             interior_x, interior_z = fc.interior_x(flux_x), fc.interior_z(flux_z)
             div_interior = fc.divergence(interior_x, interior_z, dx, dz)
             div_u = fc.divergence(ux_f, uz_f, dx, dz)
+            slip = self.wall_slip(eps, theta)
+            wall_uz = self.wall_velocity(uz, slip, mu)
             dux_dx, dux_dz = self._velocity_gradient(ux, inlet.u_x, wall=0.0)
             duz_dx, duz_dz = self._velocity_gradient(uz, inlet.u_z, wall=wall_uz)
-            heating = (mu * (2.0 * dux_dx ** 2 + 2.0 * duz_dz ** 2 + (dux_dz + duz_dx) ** 2)
-                       + (lam - 2.0 / 3.0 * mu) * (dux_dx + duz_dz) ** 2)
+            heating = (mu_heat * (2.0 * dux_dx ** 2 + 2.0 * duz_dz ** 2 + (dux_dz + duz_dx) ** 2)
+                       + (lam - 2.0 / 3.0 * mu_heat) * (dux_dx + duz_dz) ** 2)
             heating = np.maximum(heating, 0.0)
             energy_diagonal = 1.5 * (rho * eps_n / dt - div_interior + inflow_rate)
             energy_diagonal = energy_diagonal + p_hat * np.maximum(div_u, 0.0)
             energy_source = (1.5 * rho * eps_n * theta_n / dt + 1.5 * inflow_rate * inlet.theta_s
                              + p_hat * np.maximum(-div_u, 0.0) * theta)
             dissipated = closures.dissipation(eps, theta, material) if effects.dissipation else 0.0 * theta
+            if self.wall_energy_flux:
+                heating, dissipated = self._add_wall_energy_flux(heating, dissipated, eps, theta, slip, wall_uz)
             sink_diagonal, sink_source = linearise_energy_sources(heating, dissipated, theta, energy_diagonal)
             if effects.conduction:
                 k = closures.conductivity(eps, theta, material)
@@ -477,6 +576,8 @@ class KTGFSolver:
             theta = self._solve("theta_s", Equation(energy_diagonal + sink_diagonal, energy_source + sink_source,
                                                     1.5 * interior_x, 1.5 * interior_z, k_x, k_z), theta)
             theta = floor_granular_temperature(theta, counters)
+            if relax_theta < 1.0:
+                theta = previous["theta_s"] + relax_theta * (theta - previous["theta_s"])
 
             new = {"eps_s": eps, "u_x": ux, "u_z": uz, "theta_s": theta}
             changes = {k: _relative_change(new[k], previous[k], self._scale_floor[k]) for k in PRIMARY}
@@ -486,7 +587,7 @@ class KTGFSolver:
                 self.last_outlet_flux = float(np.sum(flux_z[-1]) * dx)
                 return new, sweep, change
             rising = rising + 1 if change > last_change else 0
-            if sweep >= DIVERGENCE_SWEEPS and rising >= 2:
+            if sweep >= DIVERGENCE_SWEEPS and rising >= 2 and change > DIVERGENCE_FACTOR * tolerance:
                 # sweep-to-sweep changes grew twice in a row: this step will not
                 # converge; stop now instead of spending the remaining sweeps
                 raise StepTrip(max(changes, key=changes.get),
@@ -494,6 +595,21 @@ class KTGFSolver:
             last_change = change
         raise StepTrip(max(changes, key=changes.get),
                        f"sweeps did not converge in {max_sweeps} (last relative change {change:.3g})")
+
+    def _add_wall_energy_flux(self, heating, dissipated, eps, theta, slip, wall_uz):
+        """The Johnson-Jackson wall flux into the wall cells, per volume, added to the
+        heating (the slip work C u_w^2, C ~ Theta^0.5) and to the dissipation (the wall
+        collisions D_w ~ Theta^1.5), whose powers of Theta are those of the viscous
+        heating and of gamma_s: :func:`linearise_energy_sources` then linearises them by
+        Newton with the same positivity guard (lagged, the slip heating made the sweeps
+        converge at the Picard rate 1/2, measured on stability_hopper_like)."""
+        heating, dissipated = heating.copy(), dissipated + np.zeros_like(theta)
+        material = self.scene.material
+        for side, column in enumerate((0, -1)):
+            if slip is not None:
+                heating[:, column] += slip[side] * wall_uz[side] ** 2 / self.dx
+            dissipated[:, column] += closures.wall_dissipation(eps[:, column], theta[:, column], material) / self.dx
+        return heating, dissipated
 
     def _momentum_diagonal_estimate(self, eps_n, mu, dt, ux, uz, eps):
         """a_P / V of the momentum equations (kg m-3 s-1): transient, convective and
@@ -554,7 +670,6 @@ def _integrate(scene, state, checkpoint, progress, clock, backend) -> SolverResu
     solver = KTGFSolver(scene, backend=backend)
     if state is None:
         state = initial_state(scene)
-        state.dt = stable_initial_step(scene)
     state = state.copy()
     window = scene.time
     settings = scene.solver
@@ -564,15 +679,19 @@ def _integrate(scene, state, checkpoint, progress, clock, backend) -> SolverResu
     end = window.end
     while state.t < end - 1e-12 * max(end, 1.0):
         dt = _step_to_milestone(state.t, min(state.dt, settings.dt_max), window)
+        # the step the run really started with: dt_initial, never replaced silently
+        state.counters.setdefault("dt_first_attempt", dt)
         try:
             fields, sweeps, change = solver.advance(state.fields, dt, state.counters)
         except StepTrip as trip:
             state.counters["steps_rejected"] += 1
             if dt * DT_CUT < settings.dt_min:
-                raise SolverFailure(
-                    f"scene {scene.name}: at t = {state.t:.6g} s, variable {trip.variable}: "
-                    f"{trip.reason}; the step could not be cut below dt_min = {settings.dt_min:g} s"
-                ) from None
+                message = (f"scene {scene.name}: at t = {state.t:.6g} s, variable {trip.variable}: "
+                           f"{trip.reason}; the step could not be cut below dt_min = {settings.dt_min:g} s")
+                limit = climb_limit(scene)
+                if limit is not None:
+                    raise PhysicalJam(f"{message}. A physical stop, not a numerical one: {limit}") from None
+                raise SolverFailure(message) from None
             state.dt = dt * DT_CUT
             state.counters["dt_ceiling"] = CEILING_FRACTION * dt
             state.counters["ceiling_steps"] = 0

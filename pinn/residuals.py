@@ -11,7 +11,11 @@ With every time derivative dropped, the residuals at a point are
 with the sign of the stress divergence as SPEC section 1 corrects the paper's eq. 21-22.
 Only the terms the scene's :class:`cfd.scene.Effects` switch on are built: gravity,
 the collisional pressure (inside :func:`cfd.closures.solids_pressure`), the bulk
-viscosity, the conduction flux and the collisional dissipation. Units are SI:
+viscosity, the conduction flux, the collisional dissipation and, for dense scenes,
+the frictional stress (the plastic pressure p_f and Schaeffer's viscosity mu_f of the
+local strain rate, added to the momentum equations as the CFD solver adds them:
+-grad p_f + div tau_f, tau_f = mu_f (grad u + grad u^T - 2/3 (div u) I); it does no
+work on the granular energy, :func:`cfd.closures.frictional_viscosity`). Units are SI:
 kg m-3 s-1 (mass), N m-3 (momentum), W m-3 (energy).
 
 The equations are written once, in :func:`steady_residuals`, over a *calculus*: an
@@ -123,12 +127,17 @@ def steady_residuals(fields: Fields, scene: Scene, calculus, *, terms: bool = Fa
     pressure = closures.solids_pressure(eps, theta, material, effects)
     mu = closures.shear_viscosity(eps, theta, material)
     div_u = dux_dx + duz_dz
-    isotropic = mu * div_u * (-2.0 / 3.0)
-    if effects.bulk_viscosity:
-        isotropic = isotropic + closures.bulk_viscosity(eps, theta, material) * div_u
-    tau_xx = mu * dux_dx * 2.0 + isotropic
-    tau_zz = mu * duz_dz * 2.0 + isotropic
-    tau_xz = mu * (dux_dz + duz_dx)
+
+    def stress(viscosity, bulk=None):
+        """(tau_xx, tau_zz, tau_xz) of a viscosity [and a bulk viscosity]."""
+        isotropic = viscosity * div_u * (-2.0 / 3.0)
+        if bulk is not None:
+            isotropic = isotropic + bulk * div_u
+        return (viscosity * dux_dx * 2.0 + isotropic, viscosity * duz_dz * 2.0 + isotropic,
+                viscosity * (dux_dz + duz_dx))
+
+    bulk = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else None
+    tau_xx, tau_zz, tau_xz = stress(mu, bulk)
     dp_dx, dp_dz = grad(pressure)
 
     momentum_x = {
@@ -141,6 +150,13 @@ def steady_residuals(fields: Fields, scene: Scene, calculus, *, terms: bool = Fa
         "pressure": dp_dz,
         "stress": -(ddx(tau_xz) + ddz(tau_zz)),
     }
+    if effects.frictional_stress:
+        friction = scene.friction
+        invariant = closures.strain_rate_invariant(dux_dx, dux_dz, duz_dx, duz_dz)
+        f_xx, f_zz, f_xz = stress(closures.frictional_viscosity(eps, invariant, friction, material))
+        df_dx, df_dz = grad(closures.frictional_pressure(eps, friction, material))
+        momentum_x["friction"] = df_dx - (ddx(f_xx) + ddz(f_xz))
+        momentum_z["friction"] = df_dz - (ddx(f_xz) + ddz(f_zz))
     if effects.has_gravity:
         g_x, g_z = effects.gravity
         weight = value(eps) * rho

@@ -155,8 +155,10 @@ def _list_scenes() -> int:
     for name in builtin_scene_names():
         scene = load_scene(name)
         grid = f"{scene.grid.nx}x{scene.grid.nz}"
-        print(f"{name:<28} {grid:>8}  convection: {scene.solver.convection:<8}  "
-              f"effects: {', '.join(scene.effects.names()) or 'none'}")
+        walls = "" if scene.walls.velocity == "no-slip" else f"  walls: {scene.walls.velocity}"
+        expect = f"  expect: {scene.expect.outcome}" if scene.expect.outcome else ""
+        print(f"{name:<32} {grid:>8}  convection: {scene.solver.convection:<8}  "
+              f"effects: {', '.join(scene.effects.names()) or 'none'}{walls}{expect}")
     return 0
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from cfd.scene import Effects, load_scene
+from cfd.scene import Effects, Friction, load_scene
 from pinn.jets import Jet
 from pinn.network import Fields, GranularPINN
 from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, finite_difference_residuals,
@@ -66,6 +66,34 @@ def test_jet_residuals_match_nested_autograd(variant):
         expected = by_autograd[equation].detach()
         error = float((by_jets[equation].detach() - expected).abs().max() / expected.abs().max())
         assert error < 1e-10, f"{variant} {equation}: relative error {error:.2e}"
+
+
+@pytest.mark.parametrize("model_name, eps_min", [("johnson-jackson", 0.2), ("schaeffer", 0.25)])
+def test_frictional_stress_jets_match_nested_autograd(model_name, eps_min):
+    """The frictional terms (plastic pressure, Schaeffer's strain-rate dependent
+    viscosity) through jets equal nested autograd; the onset is set low so that the
+    random network's eps_s (about 0.3) lies mostly in the frictional range."""
+    scene = dataclasses.replace(BASE, effects=dataclasses.replace(BASE.effects, frictional_stress=True),
+                                friction=Friction(model=model_name, eps_min=eps_min))
+    model = random_network(11)
+    points = random_points(60, 7)
+    by_jets = jet_residuals(model, points, scene, terms=True)
+    by_autograd = autograd_residuals(model, points, scene, terms=True)
+    for equation in ("momentum_x", "momentum_z"):
+        friction = by_autograd[equation]["friction"].detach()
+        assert int((friction != 0).sum()) >= 30, "the frictional term should act at most points"
+        error = float((by_jets[equation]["friction"].detach() - friction).abs().max() / friction.abs().max())
+        assert error < 1e-10, f"{model_name} {equation}: relative error {error:.2e}"
+    plain = jet_residuals(model, points, dataclasses.replace(scene, effects=BASE.effects), terms=True)
+    for equation in EQUATIONS:
+        assert "friction" not in plain[equation]
+        for term, values in plain[equation].items():
+            assert torch.equal(values.detach() if isinstance(values, torch.Tensor) else values.value.detach(),
+                               _value(by_jets[equation][term])), f"{equation} {term} changed by friction"
+
+
+def _value(item):
+    return item.detach() if isinstance(item, torch.Tensor) else item.value.detach()
 
 
 def test_training_gradients_match_nested_autograd():

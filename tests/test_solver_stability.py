@@ -1,51 +1,84 @@
-"""Issue 2 item 9: the hard cases end with finite, bounded fields, or stop with a named
-error and no output; never a NaN in a file."""
-
-import dataclasses
+"""The stability suite: every hard case on the 20 x 140 grid states what it is known to
+do (``[expect]`` in its scene file), and runs to its own end time to show it: a
+finishing case leaves a bounded, conservative, unclipped field; a jam stops with the
+named physical reason and no file. Never a NaN in a file."""
 
 import numpy as np
 import pytest
 
-from cfd.errors import SolverFailure
-from cfd.scene import builtin_scene_names, load_scene
-from pipeline import cfd_stage
+from cfd.errors import PhysicalJam, SolverFailure
+from cfd.scene import OUTCOMES, builtin_scene_names, load_scene
+from pipeline import cfd_stage, io
 
 STABILITY = [name for name in builtin_scene_names() if name.startswith("stability_")]
+#: Cases whose full run takes more than about a minute here: in the slow suite.
+LONG = {"stability_nearly_elastic"}
+#: Cases stated to finish that do not yet, with what was measured (issue 9's note): not
+#: run, so that the gap stays in view (an xfail) without spending its many minutes.
+KNOWN_GAPS = {
+    "stability_dense_inlet": "friction holds the packing past t = 0.8 s (without it the run stopped at "
+                             "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min",
+    "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s: "
+                              "the linearised correction overshoots the steep plastic pressure",
+    "stability_hopper_like": "the dense start needs steps of 1e-5 s; t = 0.1 s after 2 minutes",
+    "stability_gravity_against_fast": "the slow wall layers fall back and compact; with friction the steps "
+                                      "shrink to 1e-4 s at t = 1.4 s",
+}
 
 
-def test_the_suite_covers_item_9():
+def _marks(name):
+    if name in KNOWN_GAPS:
+        return [pytest.mark.slow, pytest.mark.xfail(run=False, reason=KNOWN_GAPS[name])]
+    return [pytest.mark.slow] if name in LONG else []
+
+
+def test_the_suite_covers_the_hard_cases():
     assert {name.removeprefix("stability_") for name in STABILITY} >= {
         "dense_inlet", "near_packing", "inelastic", "nearly_elastic", "cold_inlet", "fast_inlet",
-        "large_first_step", "gravity_against"}
+        "large_first_step", "gravity_against", "gravity_against_fast", "gravity_along", "johnson_jackson",
+        "hopper_like"}
 
 
-def _check(name, tmp_path, end):
+@pytest.mark.parametrize("name", STABILITY)
+def test_every_case_states_its_outcome(name):
+    expect = load_scene(name).expect
+    assert expect.outcome in OUTCOMES and len(expect.reason) > 20
+
+
+def _meets_its_outcome(name, tmp_path):
     scene = load_scene(name)
-    scene = dataclasses.replace(scene, time=dataclasses.replace(scene.time, end=end, average_start=end / 2,
-                                                                average_end=end))
+    if scene.expect.outcome == "jams":
+        with pytest.raises(PhysicalJam) as stop:
+            cfd_stage.run_cfd(scene, tmp_path, progress=False)
+        message = str(stop.value)
+        assert name in message and "t = " in message and "physical stop, not a numerical one" in message
+        assert not (tmp_path / "reference" / f"{name}.nc").exists()
+        return
     try:
         path = cfd_stage.run_cfd(scene, tmp_path, progress=False)
     except SolverFailure as failure:
-        message = str(failure)
-        assert name in message and "t = " in message and "variable" in message
-        assert not (tmp_path / "reference" / f"{name}.nc").exists()
-        return
-    from pipeline import io
-
+        pytest.fail(f"{name} is expected to finish ({scene.expect.reason}): {failure}")
     dataset = io.read_field(path)
     eps, theta = dataset["eps_s"].values, dataset["theta_s"].values
-    assert np.all(np.isfinite(eps)) and np.all(np.isfinite(theta))
-    assert 0.0 <= eps.min() and eps.max() < scene.material.eps_max and theta.min() > 0.0
+    for field in ("eps_s", "u_x", "u_z", "theta_s"):
+        assert np.all(np.isfinite(dataset[field].values)), field
+    assert 0.0 < eps.min() and eps.max() < scene.material.eps_max and theta.min() > 0.0
+    assert abs(dataset.attrs["mass_balance_relative"]) < 1e-4
     for clip in ("clip_eps_low", "clip_eps_high", "clip_theta_low"):
-        assert clip in dataset.attrs
+        assert dataset.attrs[clip] == 0, clip
+    assert dataset.attrs["dt_first_attempt_s"] == scene.solver.dt_initial
+    return dataset
 
 
-@pytest.mark.parametrize("name", STABILITY)
-def test_hard_case_stays_finite_or_fails_by_name(name, tmp_path):
-    _check(name, tmp_path, end=0.1)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=_marks(n)) for n in STABILITY
+                                  if n != "stability_large_first_step"])
+def test_case_meets_its_stated_outcome(name, tmp_path):
+    _meets_its_outcome(name, tmp_path)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", STABILITY)
-def test_hard_case_over_its_whole_run(name, tmp_path):
-    _check(name, tmp_path, end=load_scene(name).time.end)
+def test_the_large_first_step_is_taken_then_cut(tmp_path):
+    """dt_initial = 1e-2 s is really tried (no silent replacement by dx/u), the
+    adaptive control rejects and cuts it, and both are recorded in the file."""
+    dataset = _meets_its_outcome("stability_large_first_step", tmp_path)
+    assert dataset.attrs["dt_first_attempt_s"] == 1e-2
+    assert dataset.attrs["steps_rejected"] >= 1

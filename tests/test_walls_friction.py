@@ -1,0 +1,154 @@
+"""Johnson-Jackson walls and the frictional stress: their limits, hand values of the
+closures, and that a switch adds nothing where its physics does not act."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cfd import closures, solver
+from cfd.errors import BadInput
+from cfd.scene import Friction, load_scene, parse_scene
+
+BASE = load_scene("pipe_tiny")
+
+
+def channel(walls=None, friction=None, effects=None, material=None, end=0.3):
+    """A 10 x 70 pipe_tiny channel to ``end`` with the given parts replaced."""
+    scene = dataclasses.replace(
+        BASE, grid=dataclasses.replace(BASE.grid, nx=10, nz=70),
+        time=dataclasses.replace(BASE.time, end=end, average_start=end / 2, average_end=end))
+    parts = {"walls": walls, "friction": friction, "effects": effects, "material": material}
+    return dataclasses.replace(scene, **{k: v for k, v in parts.items() if v is not None})
+
+
+def walls(velocity, theta="adiabatic", specularity=0.0):
+    return dataclasses.replace(BASE.walls, velocity=velocity, theta=theta, specularity=specularity)
+
+
+def mean(scene):
+    return solver.run(scene).mean
+
+
+@pytest.fixture(scope="module")
+def wall_runs():
+    runs = {
+        "no-slip": mean(channel(walls("no-slip"))),
+        "free-slip": mean(channel(walls("free-slip"))),
+        "jj-0": mean(channel(walls("johnson-jackson", specularity=0.0))),
+        "jj-0.5": mean(channel(walls("johnson-jackson", specularity=0.5))),
+        # beyond the physical [0, 1]: the limit of a wall coefficient C -> infinity
+        "jj-1e9": mean(channel(walls("johnson-jackson", specularity=1e9))),
+    }
+    return runs
+
+
+#: RMS scale below which a field counts as zero: u_x of these symmetric channels is
+#: round-off (1e-16 m/s), measured against the inlet speed.
+FLOORS = {"u_x": BASE.inlet.u_z}
+
+
+def _relative(a, b, name=""):
+    scale = max(float(np.sqrt(np.mean(b ** 2))), FLOORS.get(name, 0.0))
+    return float(np.sqrt(np.mean((a - b) ** 2))) / scale
+
+
+def test_zero_specularity_is_free_slip(wall_runs):
+    for name in solver.PRIMARY:
+        assert _relative(wall_runs["jj-0"][name], wall_runs["free-slip"][name], name) < 1e-12, name
+
+
+def test_a_large_wall_coefficient_approaches_no_slip(wall_runs):
+    for name in ("u_z", "eps_s", "theta_s"):
+        assert _relative(wall_runs["jj-1e9"][name], wall_runs["no-slip"][name]) < 1e-5, name
+    # and it is a limit, not the no-slip code path: the free-slip field is far away
+    assert _relative(wall_runs["free-slip"]["u_z"], wall_runs["no-slip"]["u_z"]) > 1e-2
+
+
+def test_partial_slip_lies_between_the_limits(wall_runs):
+    wall = {name: run["u_z"][:, 0] for name, run in wall_runs.items()}
+    assert np.all(wall["no-slip"] < wall["jj-0.5"]) and np.all(wall["jj-0.5"] < wall["free-slip"])
+
+
+def test_johnson_jackson_energy_flux_limits():
+    """Elastic walls without slip exchange no granular energy: the adiabatic wall. With
+    e_w < 1 the wall collisions cool the wall cells."""
+    elastic = dataclasses.replace(BASE.material, wall_restitution=1.0)
+    adiabatic = mean(channel(walls("johnson-jackson", "adiabatic", 0.0), material=elastic))
+    flux = mean(channel(walls("johnson-jackson", "johnson-jackson", 0.0), material=elastic))
+    for name in solver.PRIMARY:
+        assert _relative(flux[name], adiabatic[name], name) < 1e-12, name
+    inelastic = dataclasses.replace(BASE.material, wall_restitution=0.5)
+    cooled = mean(channel(walls("johnson-jackson", "johnson-jackson", 0.0), material=inelastic))
+    assert np.all(cooled["theta_s"][:, 0] < adiabatic["theta_s"][:, 0])
+
+
+def test_slip_heats_the_wall():
+    """At equal wall restitution 1, the slip work C u_w^2 is a granular energy source."""
+    elastic = dataclasses.replace(BASE.material, wall_restitution=1.0)
+    adiabatic = mean(channel(walls("johnson-jackson", "adiabatic", 0.5), material=elastic))
+    heated = mean(channel(walls("johnson-jackson", "johnson-jackson", 0.5), material=elastic))
+    assert np.all(heated["theta_s"][:, 0] > adiabatic["theta_s"][:, 0])
+
+
+# ----------------------------------------------------------------- the closures by hand
+
+MATERIAL = BASE.material  # eps_max 0.63
+
+
+def test_johnson_jackson_plastic_pressure_by_hand():
+    friction = Friction(model="johnson-jackson", eps_min=0.5)
+    # 0.05 Pa (0.6 - 0.5)^2 / (0.63 - 0.6)^5 = 0.05 * 0.01 / 2.43e-8
+    assert closures.frictional_pressure(0.6, friction, MATERIAL) == pytest.approx(20576.13, rel=1e-6)
+    assert closures.frictional_pressure(0.45, friction, MATERIAL) == 0.0
+    eps = np.array([0.49, 0.5, 0.55, 0.6, 0.62, 0.629])
+    pressure = closures.frictional_pressure(eps, friction, MATERIAL)
+    assert pressure[0] == pressure[1] == 0.0 and np.all(np.diff(pressure[1:]) > 0)
+
+
+def test_schaeffer_plastic_pressure_by_hand():
+    friction = Friction(model="schaeffer", eps_min=0.59)
+    assert closures.frictional_pressure(0.6, friction, MATERIAL) == pytest.approx(1e24 * 1e-20, rel=1e-6)
+
+
+def test_strain_rate_invariant_of_simple_shear_and_of_pure_extension():
+    # simple shear du_z/dx = g: D_xz = g/2, I_2D = g^2 / 4
+    assert closures.strain_rate_invariant(0.0, 0.0, 4.0, 0.0) == pytest.approx(4.0)
+    # planar extension du_x/dx = a = -du_z/dz: 1/6 (4a^2 + a^2 + a^2) = a^2
+    assert closures.strain_rate_invariant(3.0, 0.0, 0.0, -3.0) == pytest.approx(9.0)
+
+
+def test_frictional_shear_stress_reaches_the_coulomb_yield():
+    """In simple shear the stress mu_f g tends to p_f sin(phi) as the shear grows
+    (Coulomb friction); at vanishing shear mu_f tends to its ceiling."""
+    friction = Friction(eps_min=0.5, angle=30.0, viscosity_max=1e3)
+    yield_stress = closures.frictional_pressure(0.6, friction, MATERIAL) * math.sin(math.radians(30.0))
+    for shear, tolerance in ((1e4, 2e-3), (1e6, 2e-5)):
+        mu = closures.frictional_viscosity(0.6, shear ** 2 / 4.0, friction, MATERIAL)
+        assert mu * shear == pytest.approx(yield_stress, rel=tolerance)
+    assert closures.frictional_viscosity(0.6, 0.0, friction, MATERIAL) == pytest.approx(1e3, rel=1e-4)
+    assert closures.frictional_viscosity(0.4, 1.0, friction, MATERIAL) == 0.0
+
+
+def test_friction_changes_nothing_below_its_onset():
+    """With the onset above every solid fraction of the dilute flow, frictional_stress
+    on gives the field of frictional_stress off, bit for bit."""
+    plain = mean(channel())
+    assert plain["eps_s"].max() < 0.6
+    friction_on = dataclasses.replace(BASE.effects, frictional_stress=True)
+    with_friction = mean(channel(effects=friction_on, friction=Friction(eps_min=0.6)))
+    for name in solver.PRIMARY:
+        np.testing.assert_array_equal(with_friction[name], plain[name])
+
+
+def test_friction_and_wall_keys_are_validated():
+    text = (BASE.source_text.replace('theta = "adiabatic"', 'theta = "adiabatic"\nspecularity = 1.5'))
+    with pytest.raises(BadInput, match="walls.specularity"):
+        parse_scene(text, origin="bad.toml")
+    for table, problem in (('[friction]\nmodel = "coulomb"\n', "friction.model"),
+                           ("[friction]\nangle = 95.0\n", "friction.angle"),
+                           ("[friction]\neps_min = 0.7\n", "friction.eps_min"),
+                           ('[expect]\noutcome = "explodes"\n', "expect.outcome")):
+        with pytest.raises(BadInput, match=problem):
+            parse_scene(BASE.source_text + "\n" + table, origin="bad.toml")
