@@ -204,7 +204,7 @@ def test_upwind_pipe_tiny_is_unchanged():
 
 
 def test_van_leer_pipe_tiny_is_the_committed_references_solver():
-    """The solver that made results/reference/pipe.nc (van Leer, SOLVER_VERSION 2)
+    """The solver that made results/reference/pipe.nc (van Leer, SOLVER_VERSION 3)
     still gives its numbers: a short pipe_tiny run against values stored when the
     reference was made. A change here means the committed reference is stale."""
     observed, steps = _tiny_signature("van_leer")
