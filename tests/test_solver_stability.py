@@ -20,7 +20,6 @@ KNOWN_GAPS = {
                              "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s: "
                               "the linearised correction overshoots the steep plastic pressure",
-    "stability_hopper_like": "the dense start needs steps of 1e-5 s; t = 0.1 s after 2 minutes",
     "stability_gravity_against_fast": "the slow wall layers fall back and compact; with friction the steps "
                                       "shrink to 1e-4 s at t = 1.4 s",
 }
