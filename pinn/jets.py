@@ -30,8 +30,8 @@ value only. Everything here is ordinary torch, so reverse-mode
 autograd (for the training gradient with respect to the network weights) and
 ``torch.compile`` both pass through it.
 
-:func:`linear`, :func:`tanh`, :func:`sigmoid`, :func:`softplus` and :func:`clip` also
-accept plain tensors, so one network definition serves value-only and jet evaluation.
+:func:`linear`, :func:`tanh`, :func:`sigmoid`, :func:`softplus`, :func:`exp` and
+:func:`clip` also accept plain tensors, so one network definition serves value-only and jet evaluation.
 """
 
 from __future__ import annotations
@@ -258,6 +258,11 @@ def _softplus_derivatives(a):
     return F.softplus(a), s, s * (1.0 - s)
 
 
+def _exp_derivatives(a):
+    e = torch.exp(a)
+    return e, e, e
+
+
 def tanh(x):
     """tanh; g' = 1 - tanh^2, g'' = -2 tanh (1 - tanh^2)."""
     return _unary(x, torch.tanh, _tanh_derivatives)
@@ -271,6 +276,11 @@ def sigmoid(x):
 def softplus(x):
     """ln(1 + exp(a)); g' = sigmoid(a), g'' = sigmoid(a)(1 - sigmoid(a))."""
     return _unary(x, F.softplus, _softplus_derivatives)
+
+
+def exp(x):
+    """exp(a); g' = g'' = exp(a)."""
+    return _unary(x, torch.exp, _exp_derivatives)
 
 
 def clip(x, lo: float | None = None, hi: float | None = None):

@@ -25,6 +25,19 @@ the pre-activations are clamped so that ``0 < eps_s < eps_max`` and ``theta_s > 
 hold in float32 and float64 for any input, and the closures' derivatives stay finite.
 Inside the clamp range (|a_2| <= 15, a_3 >= -30) the functions are exactly the paper's.
 
+Two options, both off by default (the paper's network, bit for bit):
+
+* ``temperature="log"``: ``theta_s = exp(a + b a_3)`` instead of softplus, with ``a`` and
+  ``b`` the mean and standard deviation of ln theta_s over the training probes
+  (:meth:`GranularPINN.set_log_temperature_statistics`; buffers, so they travel with
+  the weights). theta_s spans three decades in the pipe (3e-4 to 0.3 m2 s-2); in the
+  log form a unit of the raw output is one standard deviation of ln theta_s
+  everywhere, where softplus's slope is theta_s itself in the cold core.
+* ``mirror=True``: exact symmetry about the channel axis x = 0. The network ``N`` is
+  evaluated at (x, z) and (-x, z) and the pre-activations combined as
+  ``a_0 = (N_0(x) - N_0(-x)) / 2`` (u_x odd) and ``a_k = (N_k(x) + N_k(-x)) / 2``
+  (u_z, eps_s, theta_s even), before the point-wise output maps.
+
 The same :meth:`GranularPINN.forward` serves plain tensors (values only) and
 :class:`pinn.jets.Jet` inputs (values and derivatives up to second order).
 """
@@ -47,6 +60,13 @@ FRACTION_OUTPUT_BIAS = -0.1
 FRACTION_PREACTIVATION_LIMIT = 15.0
 #: softplus(-30) ~ 9.4e-14 m2 s-2: positive, and theta^-1/2 stays far from overflow.
 TEMPERATURE_PREACTIVATION_FLOOR = -30.0
+#: Bounds on ln theta_s in the log-temperature output: exp(-30) ~ 9.4e-14 m2 s-2 (as the
+#: softplus floor) and exp(5) ~ 148 m2 s-2, hundreds of times any granular temperature
+#: of these scenes, so that an early wild output cannot overflow the closures.
+LOG_TEMPERATURE_BOUNDS = (-30.0, 5.0)
+TEMPERATURE_OUTPUTS = ("softplus", "log")
+#: Parity of the four outputs under x -> -x: u_x odd, u_z, eps_s, theta_s even.
+MIRROR_PARITY = (-1.0, 1.0, 1.0, 1.0)
 
 
 class Fields(NamedTuple):
@@ -63,6 +83,11 @@ def bounded_fraction_preactivation(a):
     exactly 0 or 1 in float32, and eps_s = 0 or eps_max would make g0 and the closures'
     derivatives singular. The clamp's gradient is zero, never NaN."""
     return jets.clip(a, -FRACTION_PREACTIVATION_LIMIT, FRACTION_PREACTIVATION_LIMIT)
+
+
+def log_temperature_exponent(a):
+    """Clamp ln theta_s into :data:`LOG_TEMPERATURE_BOUNDS` (the clamp's gradient is zero)."""
+    return jets.clip(a, *LOG_TEMPERATURE_BOUNDS)
 
 
 def temperature_preactivation_floor(a):
@@ -83,11 +108,21 @@ class GranularPINN(nn.Module):
         hidden_layers: int = HIDDEN_LAYERS,
         hidden_width: int = HIDDEN_WIDTH,
         generator: torch.Generator | None = None,
+        temperature: str = "softplus",
+        mirror: bool = False,
     ):
         super().__init__()
+        if temperature not in TEMPERATURE_OUTPUTS:
+            raise ValueError(f"temperature output {temperature!r}: expected one of {TEMPERATURE_OUTPUTS}")
         self.eps_max = float(eps_max)
+        self.temperature = temperature
+        self.mirror = bool(mirror)
         self.register_buffer("input_scale", torch.tensor([2.0 / width, 2.0 / height]))
         self.register_buffer("input_offset", torch.tensor([0.0, -1.0]))
+        if temperature == "log":
+            # registered only in the log form, so that the paper's state_dict is unchanged
+            self.register_buffer("log_theta_mean", torch.tensor(0.0))
+            self.register_buffer("log_theta_std", torch.tensor(1.0))
         sizes = [2] + [hidden_width] * hidden_layers + [4]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
         self.reset_parameters(generator)
@@ -107,12 +142,43 @@ class GranularPINN(nn.Module):
                 layer.bias.zero_()
             self.layers[-1].bias[2] = FRACTION_OUTPUT_BIAS
 
+    def set_log_temperature_statistics(self, theta_s: torch.Tensor) -> None:
+        """a, b of the log-temperature output from probe temperatures ``theta_s`` (m2 s-2):
+        the mean and the standard deviation (population, floored at 1e-3 so that a
+        single probe or a uniform field still gives a usable scale) of ln theta_s."""
+        if self.temperature != "log":
+            raise ValueError("log-temperature statistics belong to a network with temperature='log'")
+        logs = torch.log(torch.as_tensor(theta_s, dtype=torch.float64).clamp(min=1e-30))
+        with torch.no_grad():
+            self.log_theta_mean.fill_(float(logs.mean()))
+            self.log_theta_std.fill_(max(float(logs.std(unbiased=False)), 1e-3))
+
     def preactivations(self, points):
-        """Output-layer pre-activations ``a`` at ``points`` ((N, 2) in m, or a coordinate jet)."""
+        """Output-layer pre-activations ``a`` at ``points`` ((N, 2) in m, or a coordinate jet);
+        with ``mirror``, the symmetrised combination of the module docstring."""
         if isinstance(points, jets.Jet):
             hidden = points
         else:
             hidden = points * self.input_scale + self.input_offset
+        if not self.mirror:
+            return self._network(hidden)
+        return self._symmetrised(hidden)
+
+    def _symmetrised(self, scaled):
+        """One network pass over the scaled inputs and their mirror images (s_x -> -s_x,
+        and in a jet ds_x/dx -> -ds_x/dx), split and combined with :data:`MIRROR_PARITY`."""
+        flip = torch.tensor([-1.0, 1.0], dtype=jets.value(scaled).dtype, device=jets.value(scaled).device)
+        count = jets.value(scaled).shape[0]
+        if isinstance(scaled, jets.Jet):
+            both = jets.Jet(tuple(torch.cat([part, part * flip]) for part in scaled.parts))
+        else:
+            both = torch.cat([scaled, scaled * flip])
+        a = self._network(both)
+        parity = torch.tensor(MIRROR_PARITY, dtype=flip.dtype, device=flip.device)
+        return (a[:count] + a[count:] * parity) * 0.5
+
+    def _network(self, hidden):
+        """The MLP on scaled inputs (tensor or jet)."""
         for layer in self.layers[:-1]:
             hidden = jets.tanh(jets.linear(hidden, layer.weight, layer.bias))
         last = self.layers[-1]
@@ -121,7 +187,11 @@ class GranularPINN(nn.Module):
     def activate(self, a) -> Fields:
         """Output activations of SPEC section 4 on pre-activations ``a`` (..., 4)."""
         eps_s = self.eps_max * jets.sigmoid(bounded_fraction_preactivation(a[..., 2]))
-        theta_s = jets.softplus(temperature_preactivation_floor(a[..., 3]))
+        if self.temperature == "log":
+            exponent = a[..., 3] * self.log_theta_std + self.log_theta_mean
+            theta_s = jets.exp(log_temperature_exponent(exponent))
+        else:
+            theta_s = jets.softplus(temperature_preactivation_floor(a[..., 3]))
         return Fields(a[..., 0], a[..., 1], eps_s, theta_s)
 
     def forward(self, points: torch.Tensor) -> Fields:

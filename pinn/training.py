@@ -29,6 +29,7 @@ records the event in the history.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import sys
 import time
@@ -42,6 +43,7 @@ from cfd.errors import SolverFailure
 from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
 from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
+from pinn.weighting import GradientNormBalance
 
 PHYSICS_TERMS = tuple(f"loss_{equation}" for equation in EQUATIONS)
 DATA_TERMS = ("loss_data_u_x", "loss_data_u_z", "loss_data_eps_s", "loss_data_theta_s")
@@ -84,6 +86,22 @@ class Preset:
     wall temperatures then stay two decades low for thousands of steps. Measured on
     pipe.nc: 2000 warm-up steps, 16 s, give a paper data loss of 3.6e-4 with the
     logarithm and 2.9e-2 without.)
+
+    Methods, each off by default (the recipe above, bit for bit, when off):
+
+    * ``temperature_output``: "softplus" (paper) or "log", theta_s = exp(a + b N) with a, b
+      the mean and standard deviation of ln theta_s over the training probes
+      (:class:`pinn.network.GranularPINN`).
+    * ``loss_balance``: "sigmoid" (paper eq. 31, ``weight``) or "gradient_norm", one weight
+      per equation and per data term from the norms of their gradients, re-estimated every
+      ``balance_every`` steps with moving-average factor ``balance_alpha``
+      (:mod:`pinn.weighting`, Wang, Teng & Perdikaris 2021).
+    * ``mirror``: exact symmetry about x = 0 (u_x odd, the others even).
+    * ``polish_dtype``: None (the training's precision) or "float64", the precision of
+      the L-BFGS finish (the network and the problem are promoted for it, and the
+      weights stay float64 after it); ``polish_resample``: a fresh draw of the polish's
+      collocation points (and a fresh L-BFGS memory, since the objective changed) every
+      that many iterations, 0 for one fixed draw.
     """
 
     name: str
@@ -96,6 +114,13 @@ class Preset:
     polish_iterations: int = 0
     polish_history: int = 50
     data_warmup: int = 0
+    temperature_output: str = "softplus"
+    loss_balance: str = "sigmoid"
+    balance_every: int = 250
+    balance_alpha: float = 0.9
+    mirror: bool = False
+    polish_dtype: str | None = None
+    polish_resample: int = 0
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -111,14 +136,49 @@ class Preset:
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
     "paper": Preset("paper", 1e-4),
-    # Measured faster recipe (pipe.nc, heights8, this 2-core machine; see the issue's
-    # note): a data warm-up with a log-temperature misfit, then Adam from 3e-3 decaying
-    # geometrically to 3e-5 on random minibatches of 2048 cell centres. Against 2e-3,
-    # 4096 points and a 3000-step warm-up it reached full-field L2 eps_s 4.1e-2 rather
-    # than 5.2e-2 in less time; the paper preset was at 1.4 after the same 9 minutes.
+    # An earlier session's recipe, the base of the ablation: a data warm-up with a
+    # log-temperature misfit, then Adam from 3e-3 decaying geometrically to 3e-5 on
+    # random minibatches of 2048 cell centres. Its values were chosen on pipe.nc by
+    # full-field L2 (2e-3, 4096 points and a 3000-step warm-up were worse), i.e.
+    # against the answer; they have not been re-chosen by held-out probes since.
     "fast": Preset("fast", 3e-3, schedule="exponential", final_learning_rate=3e-5,
                    batch_size=2048, warmup=100, data_warmup=5000),
 }
+# The project's recipe (the budgets below): ``fast`` with the losses balanced by their
+# gradient norms and an exactly mirror-symmetric network (kept only where the case is
+# symmetric: pipeline.train_stage.mirror_asymmetry). Chosen by held-out probe
+# validation (validation.json: 1/8 of the heights8 probes held out, a second model
+# trained on the rest), pipe_coarse, seed 0, 9000 iterations each
+# (results/studies/ablation_pipe_coarse.md): the geometric mean of the held-out L2 of
+# u_x, u_z, eps_s, theta_s went from 0.064 (fast) to 0.039 with gradient-norm
+# balancing, 0.052 with the mirror and 0.018 with both; on a second held-out split
+# (ablation_pipe_coarse_seed1.md) 0.080 -> 0.055 and 0.063. The same validation kept
+# the log-temperature output off (0.070). The float64 L-BFGS finish measured 0.027
+# alone once the line search that had kept every L-BFGS step at zero was fixed
+# (POLISH_EVALUATIONS), after this recipe's runs had started: its combination with
+# the two is not measured yet, so it stays off here.
+PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss_balance="gradient_norm",
+                                          mirror=True)
+#: Each method of :class:`Preset` switched on alone over ``fast``, for the ablation
+#: (``pipeline.ablation``); registered as presets ``fast+<method>``.
+METHOD_VARIANTS = {
+    "logtheta": {"temperature_output": "log"},
+    "gradnorm": {"loss_balance": "gradient_norm"},
+    "mirror": {"mirror": True},
+    "lbfgs64": {"polish_iterations": 1000, "polish_dtype": "float64", "polish_resample": 250},
+}
+
+
+def variant_preset(base: str, methods: tuple[str, ...]) -> Preset:
+    """The preset ``base`` with the :data:`METHOD_VARIANTS` named in ``methods`` switched on,
+    named ``base+m1+m2``."""
+    changes = {}
+    for method in methods:
+        changes.update(METHOD_VARIANTS[method])
+    return dataclasses.replace(PRESETS[base], name="+".join((base, *methods)), **changes)
+
+
+PRESETS.update({f"fast+{method}": variant_preset("fast", (method,)) for method in METHOD_VARIANTS})
 
 
 @dataclass(frozen=True)
@@ -144,17 +204,40 @@ class Budget:
 
 
 BUDGETS = {
-    # A first look: the data warm-up and about a minute of physics (~3 min here).
-    "quick": Budget("quick", "fast", iterations=7000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
-                    max_wall_s=240.0),
-    # What `pipeline run all` uses: ~12-15 min at the 20-35 steps/s measured here
-    # (the slower decay of 24000 steps beat 16000 at equal wall time), never more than
-    # 17 min of training.
-    "default": Budget("default", "fast", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
-                      compile=True, max_wall_s=1020.0),
+    # A first look: the data warm-up and about a minute of physics (~3-4 min here).
+    "quick": Budget("quick", "balanced", iterations=7000, checkpoint_every=500, monitor_seconds=15.0,
+                    compile=True, max_wall_s=300.0),
+    # What `pipeline run all` uses: 24000 steps (the slower decay of 24000 steps beat
+    # 16000 at equal wall time with `fast`), about 16 min at one thread here: a
+    # `balanced` step costs about 2.8x a `fast` one (the mirrored pass and the
+    # gradient norms; 351 s against 126 s for 9000 steps on pipe_coarse), never more
+    # than the 20 min the issue allows.
+    "default": Budget("default", "balanced", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
+                      compile=True, max_wall_s=1200.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
 }
+# `pipeline run train --budget default+<method>`: the default budget with one method on
+BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], name=f"default+{method}",
+                                                         preset=f"fast+{method}")
+                for method in METHOD_VARIANTS})
+
+
+def network_options(preset: Preset) -> dict:
+    """Keyword arguments of :class:`GranularPINN` that the preset decides."""
+    return {"temperature": preset.temperature_output, "mirror": preset.mirror}
+
+
+def build_model(scene: Scene, preset: Preset, probe_theta=None,
+                generator: torch.Generator | None = None) -> GranularPINN:
+    """The network for ``preset``; with the log-temperature output its a, b come from
+    ``probe_theta`` (the training probes' theta_s, m2 s-2)."""
+    model = GranularPINN.for_scene(scene, generator=generator, **network_options(preset))
+    if preset.temperature_output == "log":
+        if probe_theta is None:
+            raise ValueError(f"preset {preset.name}: the log-temperature output needs the probe temperatures")
+        model.set_log_temperature_statistics(probe_theta)
+    return model
 
 
 # -- the problem --------------------------------------------------------------------------
@@ -176,6 +259,11 @@ class TrainingProblem:
             return torch.as_tensor(np.asarray(array, dtype=np.float64), dtype=dtype, device=device)
 
         return cls(scene, tensor(collocation), tensor(probe_points), tensor(probe_values))
+
+    def to(self, dtype: torch.dtype) -> "TrainingProblem":
+        """The same problem with its tensors in ``dtype``."""
+        return TrainingProblem(self.scene, self.collocation.to(dtype), self.probe_points.to(dtype),
+                               self.probe_values.to(dtype))
 
     @property
     def temperature_weight(self) -> torch.Tensor:
@@ -223,6 +311,70 @@ def weighted_total(terms: dict[str, torch.Tensor], w_data: float) -> dict[str, t
     return {**terms, "loss": (1.0 - w_data) * physics + w_data * terms["loss_data"]}
 
 
+class SigmoidWeighting:
+    """The paper's weights: ``loss`` = (1 - w_data) sum(L_phys) + w_data L_data with
+    w_data from :class:`DynamicWeight` (eq. 31)."""
+
+    def __init__(self, schedule: DynamicWeight):
+        self.schedule = schedule
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        w_data = self.schedule.data_weight(step, total)
+        return weighted_total(terms, w_data), w_data
+
+    def log_entries(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+class BalancedWeighting:
+    """``loss`` = sum_i lambda_i L_i over the four equations and the four data terms, the
+    lambda_i from :class:`pinn.weighting.GradientNormBalance`, re-estimated at the first
+    Adam step of the physics and every ``every`` steps after it, from the step's own
+    collocation ``points`` (the L-BFGS polish passes none and keeps them). The gradients
+    of the single terms come from an eager evaluation of the loss: a compiled backward
+    with donated buffers cannot be run once per term (it refuses ``retain_graph``), so an
+    update costs one eager forward pass and eight backward passes. Recorded as ``lambda_<term>`` in
+    the history's log, and as w_data the data terms' share of the weights."""
+
+    def __init__(self, balance: GradientNormBalance, model: GranularPINN, problem: "TrainingProblem",
+                 start: int):
+        self.balance, self.model, self.problem, self.start = balance, model, problem, start
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        if points is not None and self.balance.due(step, self.start):
+            self.balance.update(loss_terms(self.model, self.problem, points), self.model.parameters())
+        return {**terms, "loss": self.balance.total(terms)}, self.balance.data_share()
+
+    def log_entries(self) -> dict[str, float]:
+        weights = self.balance.weights or {}
+        return {f"lambda_{name.removeprefix('loss_')}": weights.get(name, math.nan) for name in self.balance.names}
+
+    def state_dict(self) -> dict:
+        return self.balance.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.balance.load_state_dict(state)
+
+
+def make_weighting(preset: Preset, model: GranularPINN, problem: "TrainingProblem", total: int):
+    """The loss weighting the preset names (``loss_balance``) for a run of ``total`` steps."""
+    if preset.loss_balance == "sigmoid":
+        return SigmoidWeighting(preset.weight)
+    if preset.loss_balance == "gradient_norm":
+        if total - min(preset.polish_iterations, total) <= preset.data_warmup:
+            raise ValueError(f"preset {preset.name}: the gradient-norm balance needs at least one Adam step "
+                             f"of the physics before the L-BFGS polish to estimate its weights")
+        balance = GradientNormBalance(PHYSICS_TERMS + DATA_TERMS, preset.balance_every, preset.balance_alpha)
+        return BalancedWeighting(balance, model, problem, start=preset.data_warmup)
+    raise ValueError(f"unknown loss balance {preset.loss_balance!r}")
+
+
 def total_loss(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
                w_data: float, residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
     """Every loss term and ``loss`` = w_phy sum(L_phys) + w_data L_data."""
@@ -263,6 +415,7 @@ def compiled_loss_terms(model: GranularPINN, problem: TrainingProblem, enabled: 
 @torch.no_grad()
 def predict(model: GranularPINN, points: torch.Tensor, batch: int = 16384) -> dict[str, np.ndarray]:
     """Values of the four fields at ``points`` (N, 2), as float64 numpy arrays."""
+    points = points.to(next(model.parameters()).dtype)  # float64 weights during a float64 polish
     chunks = [model(points[start:start + batch]) for start in range(0, points.shape[0], batch)]
     return {name: torch.cat([getattr(c, name) for c in chunks]).double().cpu().numpy()
             for name in Fields._fields}
@@ -314,31 +467,98 @@ def warmup_terms(model: GranularPINN, problem: TrainingProblem) -> dict[str, tor
     return {**{name: zero for name in PHYSICS_TERMS}, **terms, "loss": loss}
 
 
+#: Loss evaluations one L-BFGS iteration may spend, its line search included. torch's
+#: default (max_iter * 5 // 4 = 1 for one iteration per call) leaves the strong-Wolfe
+#: search no trial beyond the first: whenever the unit step fails the Armijo test it
+#: returns t = 0 and the weights never move (measured on pipe_coarse from the fast
+#: preset's end point: 20 iterations, 0 displacement). 25 is torch's own max_ls.
+POLISH_EVALUATIONS = 26
+
+
 def _make_polisher(model: GranularPINN, preset: Preset) -> torch.optim.LBFGS:
     """One L-BFGS iteration per call of ``step`` (so that checkpoints and the monitor
-    keep their rhythm), with a strong-Wolfe line search."""
-    return torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, history_size=preset.polish_history,
-                             line_search_fn="strong_wolfe")
+    keep their rhythm), with a strong-Wolfe line search of up to
+    :data:`POLISH_EVALUATIONS` - 1 trials."""
+    return torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, max_eval=POLISH_EVALUATIONS,
+                             history_size=preset.polish_history, line_search_fn="strong_wolfe")
 
 
-def _polish_step(model, polisher, compute_terms, points, w_data):
-    """One L-BFGS iteration; the terms at the last evaluation, or None when the loss or
-    the weights went non-finite."""
+def _polish_step(model, polisher, compute_terms, points, weigh):
+    """One L-BFGS iteration; (terms, w_data) at the last evaluation, or None when the
+    loss or the weights went non-finite. ``weigh(terms) -> (terms with loss, w_data)``."""
     evaluated = {}
 
     def closure():
         polisher.zero_grad(set_to_none=True)
-        terms = weighted_total(compute_terms(points), w_data)
+        terms, w_data = weigh(compute_terms(points))
         if torch.isfinite(terms["loss"]):
             terms["loss"].backward()
-        evaluated["terms"] = terms
+        evaluated["terms"], evaluated["w_data"] = terms, w_data
         return terms["loss"]
 
     polisher.step(closure)
     terms = evaluated["terms"]
     if not bool(torch.isfinite(terms["loss"])) or not _all_finite(model.parameters()):
         return None
-    return terms
+    return terms, evaluated["w_data"]
+
+
+class Polish:
+    """The L-BFGS finish of the last ``preset.polish_iterations`` steps (see :class:`Preset`):
+    its collocation draw, its optimiser and its precision.
+
+    With ``polish_dtype`` "float64" the network is promoted when the polish begins and the
+    loss is evaluated on a float64 copy of the problem (compiled anew when the budget
+    compiles): L-BFGS's curvature pairs and its line search lose their meaning where
+    float32 round-off is the size of the loss decrease they measure. The weights stay
+    float64 from then on (:func:`predict` evaluates in the weights' precision).
+    """
+
+    def __init__(self, model: GranularPINN, problem: TrainingProblem, preset: Preset, start: int,
+                 compute_terms, compile_enabled: bool):
+        self.model, self.preset, self.start = model, preset, start
+        self.dtype = getattr(torch, preset.polish_dtype) if preset.polish_dtype else None
+        self.problem, self.compute_terms = problem, compute_terms
+        self.compile_enabled = compile_enabled
+        self.optimizer, self.index = None, None
+
+    def promote(self) -> None:
+        """The network (and the problem the loss sees) in the polish's precision."""
+        if self.dtype is None or self.problem.collocation.dtype == self.dtype:
+            return
+        self.model.to(self.dtype)
+        self.problem = self.problem.to(self.dtype)
+        self.compute_terms = compiled_loss_terms(self.model, self.problem, self.compile_enabled)
+
+    def prepare(self, step: int, generator: torch.Generator, size: int) -> None:
+        """Draw the collocation points (and start a fresh L-BFGS) when the polish begins and,
+        with ``polish_resample``, every that many iterations after."""
+        resample = self.preset.polish_resample
+        due = self.optimizer is None or (resample and (step - self.start) % resample == 0)
+        if not due:
+            return
+        self.promote()
+        n_collocation = self.problem.collocation.shape[0]
+        self.index = torch.randperm(n_collocation, generator=generator)[:min(size, n_collocation)]
+        self.optimizer = _make_polisher(self.model, self.preset)
+
+    def step(self, weigh):
+        points = self.problem.collocation[self.index.to(self.problem.collocation.device)]
+        return _polish_step(self.model, self.optimizer, self.compute_terms, points, weigh)
+
+    def stop(self) -> None:
+        self.optimizer = None
+
+    def state_dict(self) -> dict:
+        if self.optimizer is None:
+            return {}
+        return {"polish_optimizer": self.optimizer.state_dict(), "polish_index": self.index}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.promote()
+        self.index = state["polish_index"]
+        self.optimizer = _make_polisher(self.model, self.preset)
+        self.optimizer.load_state_dict(state["polish_optimizer"])
 
 
 def _all_finite(tensors) -> bool:
@@ -401,20 +621,23 @@ def train(
 
     compute_terms = compiled_loss_terms(model, problem, budget.compile)
     polish_start = total - min(preset.polish_iterations, total)
-    polish = {"optimizer": None, "index": None, "stopped": False}
+    polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile)
+    weighting = make_weighting(preset, model, problem, total)
     step, lr_factor, wall_offset = 0, 1.0, 0.0
     history = new_history()
     if state is not None:
+        if "polish_optimizer" in state:
+            polish.promote()  # before the weights, so that float64 ones are not rounded
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         step, lr_factor = int(state["step"]), float(state["lr_factor"])
         wall_offset = float(state["wall_s"])
         history = copy.deepcopy(state["history"])
+        if "weighting" in state:
+            weighting.load_state_dict(state["weighting"])
         if "polish_optimizer" in state:
-            polish["index"] = state["polish_index"]
-            polish["optimizer"] = _make_polisher(model, preset)
-            polish["optimizer"].load_state_dict(state["polish_optimizer"])
+            polish.load_state_dict(state)
 
     started = time.perf_counter()
 
@@ -434,8 +657,8 @@ def train(
             "budget": budget.name,
             "preset": preset.name,
             "iterations": total,
-            **({"polish_optimizer": polish["optimizer"].state_dict(), "polish_index": polish["index"]}
-               if polish["optimizer"] is not None else {}),
+            **polish.state_dict(),
+            **({"weighting": weighting.state_dict()} if weighting.state_dict() else {}),
         }
 
     def record_monitor() -> None:
@@ -478,6 +701,8 @@ def train(
             log["w_data"].append(w_data)
             for key in LOSS_TERMS:
                 log[key].append(float(terms[key].detach()))
+            for key, number in weighting.log_entries().items():
+                log.setdefault(key, []).append(float(number))
             if bar is not None:
                 bar.set_postfix({
                     "loss": f"{log['loss'][-1]:.3e}",
@@ -511,23 +736,19 @@ def train(
 
     try:
         while step < end:
-            w_data = preset.weight.data_weight(step, total)
             if step >= polish_start:
-                if polish["optimizer"] is None:
-                    size = min(batch or n_collocation, n_collocation)
-                    polish["index"] = torch.randperm(n_collocation, generator=generator)[:size]
-                    polish["optimizer"] = _make_polisher(model, preset)
-                points = problem.collocation[polish["index"].to(problem.collocation.device)]
-                terms = _polish_step(model, polish["optimizer"], compute_terms, points, w_data)
-                if terms is None:
+                polish.prepare(step, generator, batch or n_collocation)
+                polished = polish.step(lambda found: weighting.weigh(found, step, total))
+                if polished is None:
                     model.load_state_dict(snapshot["model"])
                     record_event(step, snapshot["step"], "non-finite loss in the L-BFGS polish: polish stopped")
                     if bar is not None:
                         bar.write(f"non-finite loss in the L-BFGS polish at step {step}: restored step "
                                   f"{snapshot['step']} and stopped")
                     step = snapshot["step"]
-                    polish["optimizer"] = None
+                    polish.stop()
                     break
+                terms, w_data = polished
                 step += 1
                 if step % snapshot_every == 0:
                     snapshot = _snapshot(model, optimizer, generator, step, lr_factor)
@@ -548,7 +769,7 @@ def train(
                 else:
                     index = torch.randint(n_collocation, (batch,), generator=generator)
                     points = problem.collocation[index.to(problem.collocation.device)]
-                terms = weighted_total(compute_terms(points), w_data)
+                terms, w_data = weighting.weigh(compute_terms(points), step, total, points=points)
             loss = terms["loss"]
             finite = bool(torch.isfinite(loss))
             if finite:

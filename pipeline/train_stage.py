@@ -24,6 +24,7 @@ probe file contents, the budget (with its preset), the seed and the device.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -38,7 +39,7 @@ import xarray as xr
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
-from pinn.training import BUDGETS, Budget, TrainingProblem, predict, train
+from pinn.training import BUDGETS, PRESETS, Budget, TrainingProblem, build_model, predict, train
 from pipeline import io
 from pipeline.score import l2_relative_error
 
@@ -213,11 +214,47 @@ def reconstructed_fields(model: GranularPINN, points: torch.Tensor, shape: tuple
 
 
 # -- settings and up-to-date --------------------------------------------------------------
+#: Largest relative departure from mirror symmetry about x = 0 (u_x odd, the others
+#: even) of a reference for which a mirror-symmetric network is used: the project's
+#: own references are symmetric to 3e-14; a solver's tolerance is far above that.
+MIRROR_TOLERANCE = 1e-3
+
+
+def mirror_asymmetry(scene: Scene, reference) -> tuple[float, str]:
+    """How far the case is from mirror symmetry about x = 0, and why: inf when the
+    scene itself is asymmetric (gravity or an inlet velocity across the channel) or the
+    grid is not symmetric, else the largest relative L2 difference between a field
+    and its mirror image (u_x against -u_x(-x), measured on the scale of u_z)."""
+    if scene.effects.gravity[0] != 0.0 or scene.inlet.u_x != 0.0:
+        return float("inf"), "the scene has gravity or an inflow across the channel"
+    x = reference[io.X].values
+    if not np.allclose(x, -x[::-1], rtol=0.0, atol=1e-9 * max(float(np.abs(x).max()), 1e-30)):
+        return float("inf"), "the grid is not symmetric about x = 0"
+    worst, name_of = 0.0, ""
+    scale_u = float(np.sqrt(np.mean(reference["u_z"].values ** 2)))
+    for name, parity in (("u_x", -1.0), ("u_z", 1.0), ("eps_s", 1.0), ("theta_s", 1.0)):
+        values = reference[name].values
+        scale = scale_u if name == "u_x" else float(np.sqrt(np.mean(values ** 2)))
+        departure = float(np.sqrt(np.mean((values - parity * values[:, ::-1]) ** 2))) / max(scale, 1e-30)
+        if departure > worst:
+            worst, name_of = departure, name
+    return worst, f"{name_of} departs from mirror symmetry by {worst:.2g}"
+
+
 def training_settings(scene: Scene, reference_path: Path, probes_path: Path | None, budget: Budget,
                       device: str, seed: int, probes: str) -> dict:
-    """Everything the result depends on; its hash is the stage's cache key."""
+    """Everything the result depends on; its hash is the stage's cache key. A preset
+    with ``mirror`` keeps it only where the scene and the reference are symmetric
+    (:func:`mirror_asymmetry` within :data:`MIRROR_TOLERANCE`); the recorded preset says
+    what was used, and ``mirror_note`` why it was switched off."""
     has_probes_file = probes_path is not None and Path(probes_path).is_file()
     probes = _probe_label(probes_path, probes)
+    chosen = budget.settings()
+    if chosen["preset"].get("mirror"):
+        asymmetry, why = mirror_asymmetry(scene, io.read_field(Path(reference_path)))
+        if asymmetry > MIRROR_TOLERANCE:
+            chosen["preset"]["mirror"] = False
+            chosen["mirror_note"] = f"mirror symmetry off: {why} (tolerance {MIRROR_TOLERANCE:g})"
     return {
         "stage": STAGE_VERSION,
         "scene_sha256": scene.content_hash,
@@ -225,7 +262,7 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
         "probes": probes,
         "probes_sha256": _file_sha256(Path(probes_path)) if has_probes_file else f"from reference: {probes}",
         "network": {"hidden_layers": HIDDEN_LAYERS, "hidden_width": HIDDEN_WIDTH},
-        **budget.settings(),
+        **chosen,
         "device": device,
         "seed": seed,
     }
@@ -360,9 +397,13 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
 
 
 def load_model(path: Path, scene: Scene) -> GranularPINN:
-    """The trained network from a model.h5."""
-    state, _ = read_checkpoint(path)
-    model = GranularPINN.for_scene(scene)
+    """The trained network from a model.h5, with the output options (log temperature,
+    mirror symmetry) its recorded preset chose; a preset recorded without them (older
+    files) is the paper's network."""
+    state, attrs = read_checkpoint(path)
+    preset = json.loads(attrs.get("settings_json") or "{}").get("preset", {})
+    model = GranularPINN.for_scene(scene, temperature=preset.get("temperature_output", "softplus"),
+                                   mirror=bool(preset.get("mirror", False)))
     model.load_state_dict(state["model"])
     return model
 
@@ -413,7 +454,10 @@ def run_train(
     problem = TrainingProblem.from_arrays(scene, collocation, probe_points, probe_values, device=torch_device)
     truth = reference_scored_fields(reference, scene)
     generator = torch.Generator().manual_seed(seed)
-    model = GranularPINN.for_scene(scene, generator=generator).to(torch_device)
+    preset = dataclasses.replace(PRESETS[budget.preset], mirror=settings["preset"]["mirror"])
+    if "mirror_note" in settings:
+        print(f"pipeline: {settings['mirror_note']}", file=sys.stderr)
+    model = build_model(scene, preset, probe_values[:, 3], generator=generator).to(torch_device)
 
     state = None
     if resume and model_path.is_file():

@@ -206,3 +206,37 @@ def test_other_running_tasks_reads_proc_loadavg(monkeypatch, tmp_path):
     real_path = train_stage.Path
     monkeypatch.setattr(train_stage, "Path", lambda p: fake if p == "/proc/loadavg" else real_path(p))
     assert train_stage.other_running_tasks(looks=3, pause=0.0) == 2
+
+
+def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
+    """The recipe's mirror-symmetric network is used on the symmetric pipe reference;
+    an external field that departs from symmetry, or a scene with gravity across the
+    channel, gets the plain network, and the settings say why."""
+    from pathlib import Path
+
+    from pinn import training
+    from pipeline.train_stage import MIRROR_TOLERANCE, mirror_asymmetry, training_settings
+
+    reference_path = Path(__file__).resolve().parents[1] / "results" / "reference" / "pipe.nc"
+    if not reference_path.is_file():
+        pytest.skip("results/reference/pipe.nc not built")
+    scene = load_scene("pipe")
+    budget = training.BUDGETS["default"]
+    assert training.PRESETS[budget.preset].mirror
+    reference = io.read_field(reference_path)
+    assert mirror_asymmetry(scene, reference)[0] < 1e-10
+    kept = training_settings(scene, reference_path, None, budget, "cpu", 0, "heights8")
+    assert kept["preset"]["mirror"] and "mirror_note" not in kept
+
+    tilted = reference.copy(deep=True)
+    x = tilted["x"].values
+    tilted["eps_s"] = tilted["eps_s"] * (1.0 + 0.05 * x[None, :] / x.max())
+    path = tmp_path / "tilted.nc"
+    io.write_atomic(tilted, path)
+    asymmetry, why = mirror_asymmetry(scene, io.read_field(path))
+    assert asymmetry > MIRROR_TOLERANCE and "eps_s" in why
+    off = training_settings(scene, path, None, budget, "cpu", 0, "heights8")
+    assert off["preset"]["mirror"] is False and "eps_s" in off["mirror_note"]
+
+    sideways = dataclasses.replace(scene, effects=dataclasses.replace(scene.effects, gravity=(1.0, 0.0)))
+    assert mirror_asymmetry(sideways, reference)[0] == float("inf")

@@ -1,0 +1,217 @@
+"""An ablation of the PINN methods of :class:`pinn.training.Preset` over the ``fast`` recipe.
+
+::
+
+    python -m pipeline.ablation --scene pipe_coarse --out /tmp/abl [--iterations N]
+        [--methods logtheta,gradnorm,mirror,lbfgs64] [--combine logtheta+mirror] [--table-dir results/studies]
+
+Every row is the ``fast`` preset with the named methods switched on
+(:data:`pinn.training.METHOD_VARIANTS`), trained for the same number of iterations
+(the ``default`` budget's, unless ``--iterations``), the same seed and probe set,
+through the ordinary stages: sample, train, score and the held-out probe validation
+(:mod:`pipeline.validation`, a second model trained on 7/8 of the probes). Each
+variant has its own results tree under ``--out`` (``<out>/runs/<row>[_seed<N>]/``) sharing the
+scene's reference (``<out>/reference/<scene>.nc``, made first when missing, used as
+it is when present), so a
+rerun skips whatever is up to date.
+
+The verdict: a method "helps" only by what a user would have -- the held-out probe
+errors (their geometric mean over u_x, u_z, eps_s, theta_s) -- never by the full-field
+L2 against the reference, which is the test-set score and is shown only. Threads: one
+(``$GRANULAR_PINN_THREADS`` is set to 1 unless already set), so that the wall times
+compare and a second process on the machine is not slowed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import io, stages
+
+#: Relative change of the held-out geometric mean beyond which a row is called a change
+#: (one seed: the seed-to-seed spread is not measured here, so smaller changes are not read).
+VERDICT_MARGIN = 0.10
+COLUMNS = ("method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s",
+           "heldout_u_x", "heldout_u_z", "heldout_eps_s", "heldout_theta_s", "heldout_geomean",
+           "final_loss_physics", "final_loss_data", "verdict")
+#: Logged steps averaged for the final training losses (the minibatch losses are noisy).
+FINAL_LOSS_WINDOW = 20
+
+
+def register_budget(methods: tuple[str, ...], iterations: int) -> str:
+    """Register (in this process) the budget of one row: ``default`` with ``iterations``,
+    no wall-time guard (every row runs every iteration), the preset ``fast+methods``."""
+    from pinn import training
+
+    preset = training.variant_preset("fast", methods) if methods else training.PRESETS["fast"]
+    training.PRESETS.setdefault(preset.name, preset)
+    name = f"ablation{iterations}-{preset.name}"
+    training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
+                                                 iterations=iterations, max_wall_s=None)
+    return name
+
+
+def row_case(scene, out: Path, label: str, probes: str) -> stages.Case:
+    """The case of one row, under ``out/runs/<label>``, with the shared reference linked in."""
+    case = stages.Case(scene, out / "runs" / label, probes)
+    shared = out / "reference" / f"{scene.name}.nc"
+    case.reference_path.parent.mkdir(parents=True, exist_ok=True)
+    if not case.reference_path.exists():
+        case.reference_path.symlink_to(shared.resolve())
+    return case
+
+
+def final_losses(model_path: Path) -> tuple[float, float]:
+    """Unweighted physics sum and data loss, averaged over the last logged steps."""
+    from pinn.training import PHYSICS_TERMS
+    from pipeline.figures import read_history
+
+    history = read_history(model_path)
+    physics = sum(np.asarray(history[name], dtype=float) for name in PHYSICS_TERMS)
+    data = np.asarray(history["loss_data"], dtype=float)
+    return float(physics[-FINAL_LOSS_WINDOW:].mean()), float(data[-FINAL_LOSS_WINDOW:].mean())
+
+
+def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes: str, seed: int) -> dict:
+    label = "+".join(("fast", *methods))
+    budget = register_budget(methods, iterations)
+    case = row_case(scene, out, label + (f"_seed{seed}" if seed else ""), probes)
+    stages.stage_sample(case, seed=seed)
+    stages.stage_train(case, budget=budget, progress=True)
+    stages.stage_score(case)
+    stages.stage_validate(case, budget=budget, seed=seed, progress=True)
+    scores = json.loads(case.scores_path.read_text())
+    held = json.loads(case.validation_path.read_text())["held_out_l2"]
+    physics, data = final_losses(case.model_path)
+    row = {"method": label, "iterations": scores["iterations"], "wall_s": scores["wall_s"],
+           **{f"l2_{q}": scores["full_field"][q] for q in ("u_z", "eps_s", "theta_s")},
+           **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
+           "final_loss_physics": physics, "final_loss_data": data}
+    row["heldout_geomean"] = float(math.exp(np.mean([math.log(held[q]) for q in ("u_x", "u_z", "eps_s", "theta_s")])))
+    return row
+
+
+def verdicts(rows: list[dict]) -> None:
+    """"helps" / "hurts" / "no clear change" against the first row (the baseline), by the
+    held-out geometric mean alone."""
+    base = rows[0]["heldout_geomean"]
+    rows[0]["verdict"] = "baseline"
+    for row in rows[1:]:
+        change = row["heldout_geomean"] / base - 1.0
+        word = "helps" if change < -VERDICT_MARGIN else "hurts" if change > VERDICT_MARGIN else "no clear change"
+        row["verdict"] = f"{word} ({100 * change:+.0f} %)"
+
+
+def _commit() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + (" with uncommitted changes" if dirty else "")
+
+
+def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,
+                 probes: str, seed: int) -> tuple[Path, Path]:
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = f"ablation_{scene}" + (f"_seed{seed}" if seed else "")
+    csv_path = directory / f"{stem}.csv"
+    with open(csv_path, "w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=COLUMNS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({key: row.get(key) for key in COLUMNS})
+
+    def cell(value):
+        if isinstance(value, float):
+            return f"{value:.0f}" if value >= 100 else f"{value:.3g}"
+        return str(value)
+
+    lines = [
+        f"# Ablation of the PINN methods over the `fast` preset, scene `{scene}`",
+        "",
+        f"Probes `{probes}`, seed {seed}, {iterations} iterations per row (the same for every row), "
+        f"one torch thread; machine: {stages.machine_description()}; code: {_commit()}.",
+        "",
+        f"Command: `{command}`",
+        "",
+        "**Verdict column decided by `heldout_geomean` only** (geometric mean of the held-out probe L2 "
+        "errors of u_x, u_z, eps_s, theta_s: a model trained on 7/8 of the probes, scored on the other "
+        f"1/8; `validation.json`), against the first row, with a margin of {100 * VERDICT_MARGIN:.0f} % "
+        "(one seed: the seed-to-seed spread is not measured). The training losses (`final_loss_*`, "
+        f"unweighted, mean of the last {FINAL_LOSS_WINDOW} logged steps of the full-probe model) are shown "
+        "beside it. The full-field L2 columns (`l2_*`, `scores.json`) are the test-set score against the "
+        "reference: reported, never used to judge. `--seed` sets the held-out split and the validation "
+        "model's seed; the full-probe model (scores.json, `final_loss_*`) is the training stage's, seed 0.",
+        "",
+        "| " + " | ".join(COLUMNS) + " |",
+        "|" + "---|" * len(COLUMNS),
+    ]
+    lines += ["| " + " | ".join(cell(row.get(key)) for key in COLUMNS) + " |" for row in rows]
+    md_path = directory / f"{stem}.md"
+    md_path.write_text("\n".join(lines) + "\n")
+    return csv_path, md_path
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pinn.training import BUDGETS, METHOD_VARIANTS
+
+    parser = argparse.ArgumentParser(prog="python -m pipeline.ablation", description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", default="pipe_coarse")
+    parser.add_argument("--out", required=True, type=Path, help="results tree of the runs")
+    parser.add_argument("--probes", default="heights8")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--iterations", type=int, default=BUDGETS["default"].iterations)
+    parser.add_argument("--methods", default=",".join(METHOD_VARIANTS),
+                        help="comma-separated methods, each a row alone")
+    parser.add_argument("--combine", action="append", default=[],
+                        help="a row with several methods on, e.g. logtheta+mirror (repeatable)")
+    parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
+    args = parser.parse_args(argv)
+    os.environ.setdefault("GRANULAR_PINN_THREADS", "1")
+
+    from cfd.scene import load_scene
+
+    scene = load_scene(args.scene)
+    base = stages.Case(scene, args.out, args.probes)
+    if not base.reference_path.is_file():
+        # an existing reference is used as it is: the rows compare with each other, and a
+        # solver change since it was made must not re-run the CFD in the middle of a study
+        stages.stage_reference(base, resume=False, progress=True)
+    variants = [()] + [(m,) for m in args.methods.split(",") if m] + [tuple(c.split("+")) for c in args.combine]
+    for variant in variants:
+        unknown = [m for m in variant if m not in METHOD_VARIANTS]
+        if unknown:
+            raise SystemExit(f"unknown method(s) {unknown}; known: {', '.join(METHOD_VARIANTS)}")
+    command = "python -m pipeline.ablation " + " ".join(
+        [f"--scene {args.scene}", f"--out {args.out}", f"--probes {args.probes}", f"--seed {args.seed}",
+         f"--iterations {args.iterations}", f"--methods {args.methods}"]
+        + [f"--combine {c}" for c in args.combine])
+    rows = []
+    for variant in variants:
+        started = time.perf_counter()
+        rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed))
+        print(f"ablation: {rows[-1]['method']} done in {time.perf_counter() - started:.0f} s: "
+              f"held-out geomean {rows[-1]['heldout_geomean']:.3g}", flush=True)
+        verdicts(rows)
+        write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed)
+    for path in write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed):
+        print(f"ablation: wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,333 @@
+"""The PINN methods of :class:`pinn.training.Preset`: each off changes nothing, each on
+against a value worked out by hand or by an independent route (autograd)."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cfd.scene import load_scene
+from pinn import jets, training
+from pinn.network import GranularPINN
+from pinn.residuals import autograd_residuals, jet_residuals
+from pinn.training import PRESETS, Budget, Preset, TrainingProblem, build_model, train
+from pinn.weighting import GradientNormBalance
+
+SCENE = load_scene("pipe")
+
+
+def small_problem(seed: int = 0, collocation: int = 300, probes: int = 40) -> TrainingProblem:
+    rng = np.random.default_rng(seed)
+
+    def uniform(n):
+        return np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(0.0, 0.84, n)], axis=1)
+
+    points = uniform(probes)
+    core = 1.0 - (points[:, 0] / 0.06) ** 2
+    values = np.stack([np.zeros(probes), 2.0 * core, 0.1 + 0.3 * core, 1e-3 + 0.05 * (1.0 - core)], axis=1)
+    return TrainingProblem.from_arrays(SCENE, uniform(collocation), points, values, dtype=torch.float64)
+
+
+def small_model(preset: Preset, problem: TrainingProblem, seed: int = 0) -> GranularPINN:
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(seed), hidden_layers=2,
+                                   hidden_width=16, **training.network_options(preset)).double()
+    if preset.temperature_output == "log":
+        model.set_log_temperature_statistics(problem.probe_values[:, 3])
+    return model
+
+
+def run(preset: Preset, monkeypatch, iterations: int = 30, seed: int = 2, problem=None, **train_kwargs):
+    monkeypatch.setitem(PRESETS, preset.name, preset)
+    budget = Budget("test", preset.name, iterations=iterations, checkpoint_every=10, monitor_seconds=1e9,
+                    log_every=1)
+    problem = problem or small_problem()
+    model = small_model(preset, problem).to(problem.collocation.dtype)
+    result = train(model, problem, budget, seed=seed, progress=False, **train_kwargs)
+    return model, result
+
+
+#: The fast recipe shortened so that 30 steps reach the physics and the polish.
+BASE = dataclasses.replace(PRESETS["fast"], name="base", data_warmup=6, warmup=3, batch_size=64)
+
+
+def same_weights(a: GranularPINN, b: GranularPINN) -> bool:
+    return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+# -- off changes nothing ------------------------------------------------------------------
+def test_the_papers_preset_has_every_method_off():
+    paper = PRESETS["paper"]
+    assert paper == Preset("paper", 1e-4)
+    assert (paper.temperature_output, paper.loss_balance, paper.mirror, paper.polish_dtype,
+            paper.polish_iterations) == ("softplus", "sigmoid", False, None, 0)
+    fast = PRESETS["fast"]
+    assert (fast.temperature_output, fast.loss_balance, fast.mirror, fast.polish_dtype,
+            fast.polish_iterations) == ("softplus", "sigmoid", False, None, 0)
+
+
+@pytest.mark.parametrize("idle", [
+    {"balance_every": 7, "balance_alpha": 0.5},       # settings of a balance that is off
+    {"polish_resample": 3},                          # resampling a polish that does not run
+    {"polish_dtype": "float64"},                     # precision of a polish that does not run
+])
+def test_settings_of_a_method_that_is_off_change_nothing(monkeypatch, idle):
+    reference, _ = run(BASE, monkeypatch)
+    other, result = run(dataclasses.replace(BASE, name="idle", **idle), monkeypatch)
+    assert same_weights(reference, other)
+    assert not any(key.startswith("lambda_") for key in result.state["history"]["log"])
+    assert "weighting" not in result.state
+
+
+def test_the_paper_network_is_unchanged_when_the_options_are_off():
+    """Default options: the SPEC section 4 outputs, computed here from the
+    pre-activations by the formulas themselves, bit for bit; no extra buffers."""
+    default = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(4)).double()
+    explicit = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(4), temperature="softplus",
+                                      mirror=False).double()
+    assert list(default.state_dict()) == list(explicit.state_dict())
+    assert list(default.state_dict()) == ["input_scale", "input_offset"] + [
+        f"layers.{i}.{kind}" for i in range(6) for kind in ("weight", "bias")]
+    points = torch.tensor([[0.01, 0.2], [-0.05, 0.7]], dtype=torch.float64)
+    a = default.preactivations(points)
+    fields = explicit(points)
+    assert torch.equal(fields.u_x, a[:, 0]) and torch.equal(fields.u_z, a[:, 1])
+    assert torch.equal(fields.eps_s, 0.63 * torch.sigmoid(a[:, 2].clamp(-15.0, 15.0)))
+    assert torch.equal(fields.theta_s, F.softplus(a[:, 3].clamp(min=-30.0)))
+
+
+# -- exp jets ---------------------------------------------------------------------------
+def test_exp_jet_derivatives_equal_autograd():
+    """f = exp(x^2 z + 3 z): the jet's first and second derivatives against nested autograd."""
+    points = torch.tensor([[0.3, -0.2], [-0.7, 0.5], [1.1, 0.1]], dtype=torch.float64, requires_grad=True)
+    unit = torch.ones(2, dtype=torch.float64)
+    coordinates = jets.coordinate_jets(points.detach(), unit, torch.zeros(2, dtype=torch.float64))
+    x, z = coordinates[:, 0], coordinates[:, 1]
+    jet = jets.exp(x * x * z + 3.0 * z)
+
+    plain = torch.exp(points[:, 0] ** 2 * points[:, 1] + 3.0 * points[:, 1])
+    (first,) = torch.autograd.grad(plain.sum(), points, create_graph=True)
+    (second_x,) = torch.autograd.grad(first[:, 0].sum(), points, retain_graph=True)
+    (second_z,) = torch.autograd.grad(first[:, 1].sum(), points)
+    expected = [plain, first[:, 0], first[:, 1], second_x[:, 0], second_x[:, 1], second_z[:, 1]]
+    for part, value in zip(jet.parts, expected):
+        assert torch.allclose(part, value.detach(), rtol=1e-13, atol=0.0)
+    assert torch.equal(jets.exp(points.detach()), torch.exp(points.detach()))
+
+
+# -- the log-temperature output -----------------------------------------------------------
+def test_log_temperature_output_by_hand():
+    """Probe temperatures 1e-3 and 1e-1: a = mean ln = ln 1e-2, b = std ln = ln 10, so
+    a raw output N gives theta_s = 1e-2 * 10^N."""
+    model = GranularPINN.for_scene(SCENE, temperature="log").double()
+    model.set_log_temperature_statistics(torch.tensor([1e-3, 1e-1]))
+    assert float(model.log_theta_mean) == pytest.approx(math.log(1e-2), rel=1e-6)
+    assert float(model.log_theta_std) == pytest.approx(math.log(10.0), rel=1e-6)
+    with torch.no_grad():
+        model.layers[-1].weight.zero_()
+    point = torch.tensor([[0.0, 0.4]], dtype=torch.float64)
+    for raw, theta in [(0.0, 1e-2), (1.0, 1e-1), (-1.5, 10 ** -3.5)]:
+        with torch.no_grad():
+            model.layers[-1].bias[3] = raw
+        assert float(model(point).theta_s.detach()) == pytest.approx(theta, rel=1e-6)
+    with torch.no_grad():
+        model.layers[-1].bias[3] = 1e4  # clamped: exp(5), not inf
+    assert float(model(point).theta_s.detach()) == pytest.approx(math.exp(5.0), rel=1e-12)
+
+
+@pytest.mark.parametrize("options", [{"temperature": "log"}, {"mirror": True},
+                                     {"temperature": "log", "mirror": True}])
+def test_jet_residuals_equal_autograd_residuals_with_the_options(options):
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(3), **options).double()
+    if options.get("temperature") == "log":
+        model.set_log_temperature_statistics(torch.tensor([3e-4, 1e-2, 0.3]))
+    points = torch.tensor([[0.01, 0.2], [-0.03, 0.7], [0.05, 0.05]], dtype=torch.float64)
+    by_jets, by_autograd = jet_residuals(model, points, SCENE), autograd_residuals(model, points, SCENE)
+    for name in by_jets:
+        assert torch.allclose(by_jets[name], by_autograd[name], rtol=1e-10, atol=1e-12), name
+
+
+def test_log_temperature_statistics_come_from_the_training_probes_and_travel_with_the_weights():
+    problem = small_problem()
+    preset = dataclasses.replace(BASE, temperature_output="log")
+    model = build_model(SCENE, preset, problem.probe_values[:, 3], generator=torch.Generator().manual_seed(0))
+    logs = torch.log(problem.probe_values[:, 3])
+    assert float(model.log_theta_mean) == pytest.approx(float(logs.mean()), rel=1e-6)
+    assert float(model.log_theta_std) == pytest.approx(float(logs.std(unbiased=False)), rel=1e-6)
+    copy_ = GranularPINN.for_scene(SCENE, temperature="log")
+    copy_.load_state_dict(model.state_dict())
+    assert float(copy_.log_theta_mean) == float(model.log_theta_mean)
+    with pytest.raises(ValueError, match="probe temperatures"):
+        build_model(SCENE, preset, None)
+
+
+def test_log_temperature_training_lowers_the_loss(monkeypatch):
+    _, result = run(dataclasses.replace(BASE, name="log", temperature_output="log"), monkeypatch)
+    log = result.state["history"]["log"]
+    assert log["loss"][-1] < log["loss"][6]  # physics phase starts at step 6
+
+
+# -- mirror symmetry ----------------------------------------------------------------------
+def test_mirror_makes_u_x_odd_and_the_rest_even_exactly():
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(5), mirror=True).double()
+    points = torch.tensor([[0.013, 0.2], [0.041, 0.7], [0.0, 0.3]], dtype=torch.float64)
+    mirrored = points * torch.tensor([-1.0, 1.0], dtype=torch.float64)
+    here, there = model(points), model(mirrored)
+    assert torch.equal(here.u_x, -there.u_x)
+    assert float(here.u_x[2]) == 0.0  # odd: zero on the axis
+    for name in ("u_z", "eps_s", "theta_s"):
+        assert torch.equal(getattr(here, name), getattr(there, name))
+    jets_here, jets_there = model.forward_jets(points), model.forward_jets(mirrored)
+    # d/dx flips the parity: u_z,x odd, u_x,x even; d/dz keeps it
+    assert torch.allclose(jets_here.u_z.parts[1], -jets_there.u_z.parts[1], rtol=1e-12, atol=1e-15)
+    assert torch.allclose(jets_here.u_x.parts[1], jets_there.u_x.parts[1], rtol=1e-12, atol=1e-15)
+    assert torch.allclose(jets_here.u_x.parts[2], -jets_there.u_x.parts[2], rtol=1e-12, atol=1e-15)
+
+
+def test_mirror_is_the_average_of_the_network_and_its_reflection():
+    """The symmetrised pre-activations are (N(x) + P N(-x)) / 2 of the same weights
+    without the mirror, P = (-1, 1, 1, 1)."""
+    plain = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(6)).double()
+    mirror = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(6), mirror=True).double()
+    points = torch.tensor([[0.02, 0.4], [-0.05, 0.1]], dtype=torch.float64)
+    flipped = points * torch.tensor([-1.0, 1.0], dtype=torch.float64)
+    parity = torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64)
+    expected = 0.5 * (plain.preactivations(points) + parity * plain.preactivations(flipped))
+    assert torch.allclose(mirror.preactivations(points), expected, rtol=1e-14, atol=1e-16)
+
+
+# -- gradient-norm balance ----------------------------------------------------------------
+def test_gradient_norm_weights_on_a_toy_pair_by_hand():
+    """L_a = 3 p0 + 4 p1 (|grad| = 5), L_b = p1 (|grad| = 1): lambda_hat = (6/5, 6).
+    A second update with L_b = 2 p1 (|grad| = 2, lambda_hat = (7/5, 7/2)) averages with
+    alpha = 0.9: (0.9 * 6/5 + 0.1 * 7/5, 0.9 * 6 + 0.1 * 7/2)."""
+    p = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+    balance = GradientNormBalance(("a", "b"), every=10, alpha=0.9)
+    first = balance.update({"a": 3.0 * p[0] + 4.0 * p[1], "b": p[1]}, [p])
+    assert first == pytest.approx({"a": 6.0 / 5.0, "b": 6.0})
+    second = balance.update({"a": 3.0 * p[0] + 4.0 * p[1], "b": 2.0 * p[1]}, [p])
+    assert second == pytest.approx({"a": 0.9 * 1.2 + 0.1 * 1.4, "b": 0.9 * 6.0 + 0.1 * 3.5})
+    total = balance.total({"a": torch.tensor(1.0), "b": torch.tensor(2.0)})
+    assert float(total) == pytest.approx(second["a"] + 2.0 * second["b"])
+    assert p.grad is None  # the weights take no gradient and leave none behind
+    assert balance.due(20, start=0) and not balance.due(25, start=0)
+
+
+def test_gradient_norm_balance_keeps_the_weight_of_a_term_without_gradient():
+    p = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    balance = GradientNormBalance(("a", "b"), every=1)
+    weights = balance.update({"a": 2.0 * p[0], "b": 0.0 * p[0]}, [p])
+    assert weights == {"a": 1.0, "b": 1.0}  # no estimate for b: the start weight, a = 2 / 2
+
+
+def test_gradient_norm_training_records_weights_and_resumes_exactly(monkeypatch):
+    preset = dataclasses.replace(BASE, name="balanced", loss_balance="gradient_norm", balance_every=5)
+    straight, result = run(preset, monkeypatch)
+    log = result.state["history"]["log"]
+    lambdas = [key for key in log if key.startswith("lambda_")]
+    assert len(lambdas) == 8 and all(len(log[key]) == len(log["step"]) for key in lambdas)
+    assert all(math.isnan(value) for value in log["lambda_mass"][:5])  # warm-up: no weights yet
+    assert all(value > 0.0 for value in log["lambda_mass"][6:])
+    assert log["lambda_energy"][9] != log["lambda_energy"][12]  # re-estimated at step 11
+    weights = result.state["weighting"]["weights"]
+    # each weight is the sum of the norms over its own norm, so sum_i 1/lambda_i = 1 at an
+    # estimate; the moving average keeps it near 1
+    assert 0.5 < sum(1.0 / w for w in weights.values()) < 2.0
+
+    saved = []
+    run(preset, monkeypatch, stop_after=17, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    problem = small_problem()
+    resumed = small_model(preset, problem, seed=9)
+    budget = Budget("test", preset.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    assert same_weights(straight, resumed)
+
+
+def test_gradient_norm_balance_needs_a_physics_step_before_the_polish(monkeypatch):
+    preset = dataclasses.replace(BASE, name="no_room", loss_balance="gradient_norm", polish_iterations=24)
+    with pytest.raises(ValueError, match="at least one Adam step"):
+        run(preset, monkeypatch)
+
+
+# -- float64 L-BFGS finish ----------------------------------------------------------------
+def test_float64_polish_promotes_resamples_and_resumes_exactly(monkeypatch):
+    preset = Preset("polish64", 2e-3, batch_size=128, polish_iterations=12, polish_dtype="float64",
+                    polish_resample=5)
+    problem = small_problem().to(torch.float32)
+    draws = []
+    original = torch.randperm
+
+    def recording(*args, **kwargs):
+        draws.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "randperm", recording)
+    straight, result = run(preset, monkeypatch, problem=problem)
+    monkeypatch.setattr(torch, "randperm", original)
+    assert len(draws) == 3  # at polish steps 18, 23, 28
+    assert next(straight.parameters()).dtype == torch.float64
+    log = result.state["history"]["log"]
+    assert log["learning_rate"][18] == 1.0 and log["learning_rate"][17] != 1.0
+    assert log["loss"][-1] < log["loss"][18]
+
+    saved = []
+    run(preset, monkeypatch, problem=problem, stop_after=25, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    assert saved[-1]["model"]["layers.0.weight"].dtype == torch.float64
+    resumed = small_model(preset, problem, seed=5).float()
+    budget = Budget("test", preset.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    assert same_weights(straight, resumed)
+    # the prediction runs in the weights' precision from float32 points
+    values = training.predict(straight, problem.collocation[:5])
+    assert values["u_z"].dtype == np.float64
+
+
+def test_variant_presets_are_fast_with_one_method_on():
+    for method, changes in training.METHOD_VARIANTS.items():
+        variant = PRESETS[f"fast+{method}"]
+        assert dataclasses.replace(variant, name="fast", **{k: getattr(PRESETS["fast"], k) for k in changes}) \
+            == PRESETS["fast"]
+        assert training.BUDGETS[f"default+{method}"].preset == f"fast+{method}"
+
+
+def test_a_saved_model_comes_back_with_its_output_options(tmp_path):
+    """model.h5 records the preset; load_model rebuilds the log output and the mirror."""
+    from pipeline import train_stage
+
+    preset = PRESETS["fast+logtheta"]
+    model = build_model(SCENE, dataclasses.replace(preset, mirror=True), torch.tensor([1e-3, 1e-1]),
+                        generator=torch.Generator().manual_seed(0))
+    settings = {"preset": dataclasses.asdict(dataclasses.replace(preset, mirror=True))}
+    path = train_stage.write_checkpoint({"model": model.state_dict()}, tmp_path / "model.h5", settings)
+    loaded = train_stage.load_model(path, SCENE)
+    assert loaded.temperature == "log" and loaded.mirror
+    points = torch.tensor([[0.02, 0.3], [-0.04, 0.6]])
+    with torch.no_grad():
+        for a, b in zip(model(points), loaded(points)):
+            assert torch.equal(a, b)
+
+
+def test_polish_line_search_has_room_to_backtrack():
+    """Rosenbrock from (-1.2, 1), one L-BFGS iteration per call as the polish runs it:
+    the unit first step fails the Armijo test there, so with torch's default evaluation
+    budget (one per iteration) the search returns t = 0 and nothing moves; the polish's
+    budget reaches the minimum (1, 1) in 60 calls."""
+    w = torch.nn.Parameter(torch.tensor([-1.2, 1.0], dtype=torch.float64))
+    holder = torch.nn.Module()
+    holder.w = w
+    polisher = training._make_polisher(holder, Preset("polish", 1.0))
+
+    def closure():
+        polisher.zero_grad()
+        value = (1.0 - w[0]) ** 2 + 100.0 * (w[1] - w[0] ** 2) ** 2
+        value.backward()
+        return value
+
+    for _ in range(60):
+        polisher.step(closure)
+    assert w.detach().tolist() == pytest.approx([1.0, 1.0], abs=1e-3)
