@@ -144,10 +144,14 @@ PRESETS = {
     "fast": Preset("fast", 3e-3, schedule="exponential", final_learning_rate=3e-5,
                    batch_size=2048, warmup=100, data_warmup=5000),
 }
-# The project's recipe (the budgets below): ``fast`` with the losses balanced by their
-# gradient norms and an exactly mirror-symmetric network (kept only where the case is
-# symmetric: pipeline.train_stage.mirror_asymmetry). Chosen by held-out probe
-# validation (validation.json: 1/8 of the heights8 probes held out, a second model
+# ``balanced``: ``fast`` with the losses balanced by their gradient norms and an
+# exactly mirror-symmetric network (kept only where the case is symmetric:
+# pipeline.train_stage.mirror_asymmetry). It is *not* the budgets' recipe: on pipe.nc
+# (80 x 560, heights8, the default 24000 steps) its held-out validation gave u_z
+# 0.018, eps_s 0.13, theta_s 1.0 (Theta collapsed to ~0 from the first physics step,
+# the energy weight rising to 2.7e7; full field 0.125 / 0.736 / 0.125), against
+# 3.5e-3 / 2.8e-2 / 1.6e-2 for ``fast``, so the budgets stay on ``fast``. It was chosen
+# first by held-out probe validation (validation.json: 1/8 of the heights8 probes held out, a second model
 # trained on the rest), pipe_coarse, seed 0, 9000 iterations each
 # (results/studies/ablation_pipe_coarse.md): the geometric mean of the held-out L2 of
 # u_x, u_z, eps_s, theta_s went from 0.064 (fast) to 0.039 with gradient-norm
@@ -204,16 +208,14 @@ class Budget:
 
 
 BUDGETS = {
-    # A first look: the data warm-up and about a minute of physics (~3-4 min here).
-    "quick": Budget("quick", "balanced", iterations=7000, checkpoint_every=500, monitor_seconds=15.0,
-                    compile=True, max_wall_s=300.0),
-    # What `pipeline run all` uses: 24000 steps (the slower decay of 24000 steps beat
-    # 16000 at equal wall time with `fast`), about 16 min at one thread here: a
-    # `balanced` step costs about 2.8x a `fast` one (the mirrored pass and the
-    # gradient norms; 351 s against 126 s for 9000 steps on pipe_coarse), never more
-    # than the 20 min the issue allows.
-    "default": Budget("default", "balanced", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
-                      compile=True, max_wall_s=1200.0),
+    # A first look: the data warm-up and about a minute of physics (~3 min here).
+    "quick": Budget("quick", "fast", iterations=7000, checkpoint_every=500, monitor_seconds=15.0, compile=True,
+                    max_wall_s=240.0),
+    # What `pipeline run all` uses: ~8-15 min at the 20-35 steps/s measured here
+    # (the slower decay of 24000 steps beat 16000 at equal wall time), never more than
+    # 17 min of training.
+    "default": Budget("default", "fast", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
+                      compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
 }

@@ -209,7 +209,7 @@ def test_other_running_tasks_reads_proc_loadavg(monkeypatch, tmp_path):
 
 
 def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
-    """The recipe's mirror-symmetric network is used on the symmetric pipe reference;
+    """A mirror-symmetric preset's network is used on the symmetric pipe reference;
     an external field that departs from symmetry, or a scene with gravity across the
     channel, gets the plain network, and the settings say why."""
     from pathlib import Path
@@ -221,7 +221,7 @@ def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
     if not reference_path.is_file():
         pytest.skip("results/reference/pipe.nc not built")
     scene = load_scene("pipe")
-    budget = training.BUDGETS["default"]
+    budget = dataclasses.replace(training.BUDGETS["default"], name="mirrored", preset="balanced")
     assert training.PRESETS[budget.preset].mirror
     reference = io.read_field(reference_path)
     assert mirror_asymmetry(scene, reference)[0] < 1e-10
