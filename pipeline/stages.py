@@ -169,19 +169,19 @@ def cfd_is_up_to_date(scene: Scene, path: Path) -> bool:
     return cfd_stage.is_up_to_date(scene, path)
 
 
-def run_train(case: Case, budget: str, device: str, resume: bool, progress: bool) -> Path:
+def run_train(case: Case, budget: str, device: str, resume: bool, progress: bool, seed: int = 0) -> Path:
     from pipeline import train_stage
 
     return train_stage.run_train(case.scene, case.reference_path, case.probes_path, case.run_dir,
                                  budget=budget, device=device, resume=resume, progress=progress,
-                                 probes=case.probes)
+                                 probes=case.probes, seed=seed)
 
 
-def train_is_up_to_date(case: Case, budget: str, device: str) -> bool:
+def train_is_up_to_date(case: Case, budget: str, device: str, seed: int = 0) -> bool:
     from pipeline import train_stage
 
     return train_stage.is_up_to_date(case.scene, case.reference_path, case.probes_path, case.run_dir,
-                                     budget=budget, device=device, probes=case.probes)
+                                     budget=budget, device=device, probes=case.probes, seed=seed)
 
 
 # ---------------------------------------------------------------------------------
@@ -280,17 +280,18 @@ def stage_sample(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
 
 
 def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume: bool = True,
-                progress: bool = True) -> bool:
-    """``reconstruction.nc`` and ``model.h5`` (the training stage's own module)."""
+                progress: bool = True, seed: int = 0) -> bool:
+    """``reconstruction.nc`` and ``model.h5`` (the training stage's own module); ``seed``
+    draws the network's initial weights and the minibatches, as it draws the probes."""
     _require(case.reference_path, "cfd")
     _require(case.probes_path, "sample")
-    memo = lambda: _train_memo(case, budget, device)  # noqa: E731
-    check = lambda: train_is_up_to_date(case, budget, device)  # noqa: E731
+    memo = lambda: _train_memo(case, budget, device, seed)  # noqa: E731
+    check = lambda: train_is_up_to_date(case, budget, device, seed)  # noqa: E731
     if case.reconstruction_path.is_file() and _verified(case, "train", memo, check):
         say(f"train     up to date   {case.reconstruction_path}")
         return False
     say(f"train     running      budget {budget!r} on {device} -> {case.run_dir}")
-    run_train(case, budget, device, resume=resume, progress=progress)
+    run_train(case, budget, device, resume=resume, progress=progress, seed=seed)
     _verified(case, "train", memo, check)
     return True
 
@@ -343,9 +344,10 @@ def _cfd_memo(case: Case) -> str:
                               code=_code_sha256(["cfd/*.py", "pipeline/cfd_stage.py", "pipeline/io.py"]))
 
 
-def _train_memo(case: Case, budget: str, device: str) -> str:
+def _train_memo(case: Case, budget: str, device: str, seed: int = 0) -> str:
     files = [case.reference_path, case.probes_path, case.reconstruction_path, case.model_path]
     return io.settings_sha256(stage="train", scene=case.scene.content_hash, budget=budget, device=device,
+                              **({"seed": seed} if seed else {}),
                               probes=case.probes,
                               files=[io.file_sha256(p) if p.is_file() else None for p in files],
                               code=_code_sha256(["pinn/*.py", "cfd/*.py", "pipeline/train_stage.py",
@@ -494,7 +496,8 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
     timed = [
         ("cfd", lambda: stage_reference(case, resume=True, progress=progress), {}),
         ("sample", lambda: stage_sample(case, seed=seed, noise=noise), {"seed": seed, "noise": noise}),
-        ("train", lambda: stage_train(case, budget=budget, device=device, resume=True, progress=progress),
+        ("train", lambda: stage_train(case, budget=budget, device=device, resume=True, progress=progress,
+                                      seed=seed),
          {"budget": budget, "device": device}),
         ("score", lambda: stage_score(case), {}),
         ("figures", lambda: stage_figures(case), {}),
@@ -628,7 +631,8 @@ def main(args: argparse.Namespace) -> int:
     if args.stage == "train":
         if case.external_reference is not None:
             stage_reference(case)
-        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args))
+        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args),
+                    seed=int(getattr(args, "seed", 0) or 0))
         if getattr(args, "validate", False):
             stage_validate(case, budget=args.budget, device=args.device, seed=int(getattr(args, "seed", 0) or 0),
                            progress=_progress(args))

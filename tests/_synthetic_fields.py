@@ -88,6 +88,7 @@ class FakeStages:
     def __init__(self):
         self.cfd_calls = 0
         self.train_calls = 0
+        self.train_seeds = []
         self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
 
@@ -108,19 +109,20 @@ class FakeStages:
         with netCDF4.Dataset(path) as handle:
             return getattr(handle, "fake_scene_sha256", None) == scene.content_hash
 
-    def _train_key(self, case, budget):
+    def _train_key(self, case, budget, seed=0):
         return io.settings_sha256(reference=io.file_sha256(case.reference_path),
-                                  probes=io.file_sha256(case.probes_path), budget=budget)
+                                  probes=io.file_sha256(case.probes_path), budget=budget, seed=seed)
 
-    def run_train(self, case, budget, device, resume, progress):
+    def run_train(self, case, budget, device, resume, progress, seed=0):
         import h5py
 
         self.train_calls += 1
+        self.train_seeds.append(seed)
         if self.interrupt_training:
             raise KeyboardInterrupt
         reference = io.read_field(case.reference_path)
         reconstruction = perturbed(reference)
-        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget)})
+        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget, seed)})
         io.write_atomic(reconstruction, case.reconstruction_path)
         with h5py.File(case.model_path, "w") as handle:
             history = handle.create_group("history")
@@ -133,12 +135,12 @@ class FakeStages:
             history["l2_u_z"] = 0.3 * np.exp(-iteration / 100.0)
         return case.reconstruction_path
 
-    def train_is_up_to_date(self, case, budget, device):
+    def train_is_up_to_date(self, case, budget, device, seed=0):
         import netCDF4
 
         self.checks += 1
         with netCDF4.Dataset(case.reconstruction_path) as handle:
-            return getattr(handle, "fake_key", None) == self._train_key(case, budget)
+            return getattr(handle, "fake_key", None) == self._train_key(case, budget, seed)
 
     def install(self, monkeypatch):
         from pipeline import stages

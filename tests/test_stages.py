@@ -95,6 +95,18 @@ def test_changed_settings_rerun_what_depends_on_them(tmp_path, fakes, fast_figur
     assert fakes.train_calls == 3
 
 
+def test_the_seed_reaches_the_training_of_fixed_probes(tmp_path, fakes, fast_figures, capsys):
+    """heights8 probes are the same for every seed; the network's seed is not: another
+    seed is another training (issue 7's seeds were all the seed-0 network before)."""
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["run", "all", *TINY, *out]) == 0
+    assert main(["run", "all", *TINY, *out, "--seed", "1"]) == 0
+    assert fakes.train_seeds == [0, 1]
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out, "--seed", "1"], capsys)
+    assert code == 0 and "train     up to date" in text and fakes.train_seeds == [0, 1]
+
+
 def test_an_interrupted_run_picks_up_where_it_stopped(tmp_path, fakes, fast_figures, capsys):
     out = ["--out", str(tmp_path / "results")]
     fakes.interrupt_training = True
