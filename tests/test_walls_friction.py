@@ -152,3 +152,21 @@ def test_friction_and_wall_keys_are_validated():
                            ('[expect]\noutcome = "explodes"\n', "expect.outcome")):
         with pytest.raises(BadInput, match=problem):
             parse_scene(BASE.source_text + "\n" + table, origin="bad.toml")
+
+
+def test_backends_agree_with_slip_walls_and_friction():
+    """The FiPy-terms backend and the direct assembly through the solver on the dense
+    standpipe (Johnson-Jackson walls, both conditions; frictional stress acting above
+    eps 0.5, inlet 0.55), 10 x 70 cells for 0.02 s: the same steps and sweeps, the
+    fields to 1e-8."""
+    hopper = load_scene("stability_hopper_like")
+    scene = dataclasses.replace(
+        hopper, grid=dataclasses.replace(hopper.grid, nx=10, nz=70),
+        time=dataclasses.replace(hopper.time, end=0.02, average_start=0.01, average_end=0.02))
+    ours, theirs = solver.run(scene, backend="direct"), solver.run(scene, backend="fipy")
+    assert ours.mean["eps_s"].max() > scene.friction.eps_min
+    assert ours.state.step == theirs.state.step
+    assert ours.state.counters["sweeps_total"] == theirs.state.counters["sweeps_total"]
+    for name in solver.PRIMARY:
+        scale = max(float(np.abs(theirs.mean[name]).max()), FLOORS.get(name, 0.0))
+        np.testing.assert_allclose(ours.mean[name], theirs.mean[name], rtol=0, atol=1e-8 * scale)
