@@ -11,8 +11,6 @@ from cfd.scene import OUTCOMES, builtin_scene_names, load_scene
 from pipeline import cfd_stage, io
 
 STABILITY = [name for name in builtin_scene_names() if name.startswith("stability_")]
-#: Cases whose full run takes more than about a minute here: in the slow suite.
-LONG = {"stability_nearly_elastic"}
 #: Cases stated to finish that do not yet, with what was measured (issue 9's note): not
 #: run, so that the gap stays in view (an xfail) without spending its many minutes.
 KNOWN_GAPS = {
@@ -28,7 +26,7 @@ KNOWN_GAPS = {
 def _marks(name):
     if name in KNOWN_GAPS:
         return [pytest.mark.slow, pytest.mark.xfail(run=False, reason=KNOWN_GAPS[name])]
-    return [pytest.mark.slow] if name in LONG else []
+    return []
 
 
 def test_the_suite_covers_the_hard_cases():
