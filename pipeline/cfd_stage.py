@@ -77,10 +77,10 @@ def load_checkpoint(scene: Scene, path: Path) -> solver.SolverState:
     with h5py.File(path, "r") as store:
         if store.attrs["scene_sha256"] != scene.content_hash:
             raise BadInput(f"{path}: checkpoint was made from another version of scene {scene.name!r}; "
-                           f"run without --resume to start again")
+                           f"it cannot be continued")
         if str(store.attrs[SOLVER_VERSION_ATTR]) != solver.SOLVER_VERSION:
             raise BadInput(f"{path}: checkpoint was made by solver version {store.attrs[SOLVER_VERSION_ATTR]}, "
-                           f"this is {solver.SOLVER_VERSION}; run without --resume to start again")
+                           f"this is {solver.SOLVER_VERSION}")
         groups = {name: {key: np.array(store[name][key]) for key in store[name]}
                   for name in ("fields", "sums", "squares")}
         counters = {key: float(value) for key, value in store["counters"].attrs.items()}
@@ -135,15 +135,22 @@ def run_cfd(scene: Scene, results_root: Path, resume: bool = False, progress: bo
             backend: str = "direct") -> Path:
     """Solve ``scene`` and write ``results/reference/<scene>.nc``; returns its path.
 
-    With ``resume``, continues from the scene's checkpoint when there is one. A solver
-    failure raises :class:`cfd.errors.SolverFailure` and writes no reference file.
+    With ``resume``, continues from the scene's checkpoint when there is one; a
+    checkpoint made from another scene text or solver version cannot be continued, so
+    the run says so and starts from t = 0 (``run all`` and the studies always resume,
+    and would otherwise stop at every old checkpoint). A solver failure raises
+    :class:`cfd.errors.SolverFailure` and writes no reference file.
     """
     results_root = Path(results_root)
     checkpoint_file = checkpoint_path(scene, results_root)
     state = None
     if resume and checkpoint_file.is_file():
-        state = load_checkpoint(scene, checkpoint_file)
-        print(f"resuming {scene.name} from {checkpoint_file} at t = {state.t:.4f} s", file=sys.stderr)
+        try:
+            state = load_checkpoint(scene, checkpoint_file)
+        except BadInput as stale:
+            print(f"pipeline: {stale}; starting {scene.name} from t = 0 instead", file=sys.stderr)
+        else:
+            print(f"resuming {scene.name} from {checkpoint_file} at t = {state.t:.4f} s", file=sys.stderr)
     bar = _ProgressBar(scene, state.t if state else 0.0, progress)
     try:
         result = solver.run(scene, state=state, progress=bar,

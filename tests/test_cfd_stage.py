@@ -64,3 +64,25 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
         assert np.array_equal(loaded.fields[name], state.fields[name])
         assert np.array_equal(loaded.sums[name], state.sums[name])
     assert loaded.counters == pytest.approx(state.counters)
+
+
+def test_a_checkpoint_of_an_older_solver_is_not_resumed_but_started_over(tmp_path, capsys):
+    """run all and the studies always resume; a checkpoint made by another solver
+    version says so and the run starts from t = 0, giving the fresh run's field."""
+    import h5py
+
+    scene = shortened(load_scene("pipe_tiny"), end=0.02)
+    fresh = io.read_field(cfd_stage.run_cfd(scene, tmp_path / "fresh", progress=False))
+    checkpoint = cfd_stage.checkpoint_path(scene, tmp_path / "old")
+    checkpoint.parent.mkdir(parents=True)
+    cfd_stage.save_checkpoint(solver.run(shortened(scene, end=0.01)).state, scene, checkpoint)
+    with h5py.File(checkpoint, "r+") as store:
+        store.attrs[cfd_stage.SOLVER_VERSION_ATTR] = "0"
+    capsys.readouterr()
+    path = cfd_stage.run_cfd(scene, tmp_path / "old", resume=True, progress=False)
+    assert "solver version 0" in capsys.readouterr().err
+    np.testing.assert_array_equal(io.read_field(path)["eps_s"].values, fresh["eps_s"].values)
+    with pytest.raises(Exception, match="solver version 0"):
+        with h5py.File(checkpoint, "r+") as store:
+            store.attrs[cfd_stage.SOLVER_VERSION_ATTR] = "0"
+        cfd_stage.load_checkpoint(scene, checkpoint)
