@@ -196,8 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [m for m in variant if m not in METHOD_VARIANTS]
         if unknown:
             raise SystemExit(f"unknown method(s) {unknown}; known: {', '.join(METHOD_VARIANTS)}")
+    # the runs' directory is this machine's; the table names the commit instead
     command = "python -m pipeline.ablation " + " ".join(
-        [f"--scene {args.scene}", f"--out {args.out}", f"--probes {args.probes}", f"--seed {args.seed}",
+        [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}",
          f"--iterations {args.iterations}", f"--methods {args.methods}"]
         + [f"--combine {c}" for c in args.combine])
     rows = []
