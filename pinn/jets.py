@@ -283,6 +283,34 @@ def exp(x):
     return _unary(x, torch.exp, _exp_derivatives)
 
 
+def _sin_derivatives(a):
+    sine, cosine = torch.sin(a), torch.cos(a)
+    return sine, cosine, -sine
+
+
+def _cos_derivatives(a):
+    sine, cosine = torch.sin(a), torch.cos(a)
+    return cosine, -sine, -cosine
+
+
+def sin(x):
+    """sin(a); g' = cos(a), g'' = -sin(a)."""
+    return _unary(x, torch.sin, _sin_derivatives)
+
+
+def cos(x):
+    """cos(a); g' = -sin(a), g'' = -cos(a)."""
+    return _unary(x, torch.cos, _cos_derivatives)
+
+
+def concatenate(items, dim: int = -1):
+    """``torch.cat`` of tensors, or of jets component by component (all jets, or none)."""
+    items = list(items)
+    if not any(isinstance(item, Jet) for item in items):
+        return torch.cat(items, dim)
+    return Jet(tuple(torch.cat(parts, dim) for parts in zip(*(item.parts for item in items))))
+
+
 def clip(x, lo: float | None = None, hi: float | None = None):
     """Clamp a tensor or a jet (see :meth:`Jet.clip`)."""
     if isinstance(x, Jet):

@@ -25,7 +25,7 @@ the pre-activations are clamped so that ``0 < eps_s < eps_max`` and ``theta_s > 
 hold in float32 and float64 for any input, and the closures' derivatives stay finite.
 Inside the clamp range (|a_2| <= 15, a_3 >= -30) the functions are exactly the paper's.
 
-Two options, both off by default (the paper's network, bit for bit):
+Options, each off by default (the paper's network, bit for bit):
 
 * ``temperature="log"``: ``theta_s = exp(a + b a_3)`` instead of softplus, with ``a`` and
   ``b`` the mean and standard deviation of ln theta_s over the training probes
@@ -37,6 +37,17 @@ Two options, both off by default (the paper's network, bit for bit):
   evaluated at (x, z) and (-x, z) and the pre-activations combined as
   ``a_0 = (N_0(x) - N_0(-x)) / 2`` (u_x odd) and ``a_k = (N_k(x) + N_k(-x)) / 2``
   (u_z, eps_s, theta_s even), before the point-wise output maps.
+* ``fourier_features=m`` (``fourier_sigma``): the first layer sees
+  ``[s, sin(B s), cos(B s)]`` instead of ``s``, with ``B`` an (m, 2) matrix of
+  N(0, sigma^2) entries drawn once at initialisation (a buffer; Tancik et al. 2020,
+  Wang, Wang & Perdikaris 2021). The raw inputs are kept, and sigma about 1 on inputs in
+  [-1, 1] gives features of one or two waves across the domain: a low-frequency basis
+  that the granular fields' wall layers can use, not the high-frequency one that would
+  alias between collocation points.
+* ``weight_factorisation=True``: random weight factorisation (Wang, Wang, Seidman &
+  Perdikaris 2022), each layer's weights ``W = diag(exp(s)) V`` with ``s`` trained
+  beside ``V``; ``s`` is drawn from N(``RWF_MEAN``, ``RWF_STD``^2) and ``V = W0 / exp(s)``
+  from the Xavier ``W0``, so the initial network is the unfactorised one (to rounding).
 
 The same :meth:`GranularPINN.forward` serves plain tensors (values only) and
 :class:`pinn.jets.Jet` inputs (values and derivatives up to second order).
@@ -60,6 +71,9 @@ FRACTION_OUTPUT_BIAS = -0.1
 FRACTION_PREACTIVATION_LIMIT = 15.0
 #: softplus(-30) ~ 9.4e-14 m2 s-2: positive, and theta^-1/2 stays far from overflow.
 TEMPERATURE_PREACTIVATION_FLOOR = -30.0
+#: Random weight factorisation: mean and standard deviation of the initial log-scales s.
+RWF_MEAN = 1.0
+RWF_STD = 0.1
 #: Bounds on ln theta_s in the log-temperature output: exp(-30) ~ 9.4e-14 m2 s-2 (as the
 #: softplus floor) and exp(5) ~ 148 m2 s-2, hundreds of times any granular temperature
 #: of these scenes, so that an early wild output cannot overflow the closures.
@@ -110,6 +124,9 @@ class GranularPINN(nn.Module):
         generator: torch.Generator | None = None,
         temperature: str = "softplus",
         mirror: bool = False,
+        fourier_features: int = 0,
+        fourier_sigma: float = 1.0,
+        weight_factorisation: bool = False,
     ):
         super().__init__()
         if temperature not in TEMPERATURE_OUTPUTS:
@@ -117,14 +134,25 @@ class GranularPINN(nn.Module):
         self.eps_max = float(eps_max)
         self.temperature = temperature
         self.mirror = bool(mirror)
+        if fourier_features < 0 or not fourier_sigma > 0.0:
+            raise ValueError(f"Fourier features: count {fourier_features} must be >= 0 and sigma "
+                             f"{fourier_sigma} > 0")
+        self.fourier_features = int(fourier_features)
+        self.fourier_sigma = float(fourier_sigma)
+        self.weight_factorisation = bool(weight_factorisation)
         self.register_buffer("input_scale", torch.tensor([2.0 / width, 2.0 / height]))
         self.register_buffer("input_offset", torch.tensor([0.0, -1.0]))
         if temperature == "log":
             # registered only in the log form, so that the paper's state_dict is unchanged
             self.register_buffer("log_theta_mean", torch.tensor(0.0))
             self.register_buffer("log_theta_std", torch.tensor(1.0))
-        sizes = [2] + [hidden_width] * hidden_layers + [4]
+        sizes = [2 + 2 * self.fourier_features] + [hidden_width] * hidden_layers + [4]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        # registered only when on, so that the paper's state_dict is unchanged
+        if self.fourier_features:
+            self.register_buffer("fourier_matrix", torch.zeros(self.fourier_features, 2))
+        if self.weight_factorisation:
+            self.log_scales = nn.ParameterList(nn.Parameter(torch.zeros(size)) for size in sizes[1:])
         self.reset_parameters(generator)
 
     @classmethod
@@ -133,7 +161,9 @@ class GranularPINN(nn.Module):
                    generator=generator, **kwargs)
 
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
-        """Xavier-normal weights, zero biases, -0.1 on the eps_s output bias."""
+        """Xavier-normal weights, zero biases, -0.1 on the eps_s output bias; then, when
+        on, the Fourier matrix and the factorisation's log-scales (drawn after the
+        weights, so that the weights are the same draw as without them)."""
         with torch.no_grad():
             for layer in self.layers:
                 fan_in, fan_out = layer.in_features, layer.out_features
@@ -141,6 +171,13 @@ class GranularPINN(nn.Module):
                 layer.weight.copy_(torch.randn(layer.weight.shape, generator=generator) * std)
                 layer.bias.zero_()
             self.layers[-1].bias[2] = FRACTION_OUTPUT_BIAS
+            if self.fourier_features:
+                self.fourier_matrix.copy_(torch.randn(self.fourier_matrix.shape, generator=generator)
+                                          * self.fourier_sigma)
+            if self.weight_factorisation:
+                for layer, log_scale in zip(self.layers, self.log_scales):
+                    log_scale.copy_(RWF_MEAN + RWF_STD * torch.randn(log_scale.shape, generator=generator))
+                    layer.weight.div_(torch.exp(log_scale)[:, None])
 
     def set_log_temperature_statistics(self, theta_s: torch.Tensor) -> None:
         """a, b of the log-temperature output from probe temperatures ``theta_s`` (m2 s-2):
@@ -177,12 +214,21 @@ class GranularPINN(nn.Module):
         parity = torch.tensor(MIRROR_PARITY, dtype=flip.dtype, device=flip.device)
         return (a[:count] + a[count:] * parity) * 0.5
 
+    def _weights(self):
+        """Each layer's effective weight matrix (``diag(exp(s)) V`` when factorised)."""
+        if not self.weight_factorisation:
+            return [layer.weight for layer in self.layers]
+        return [layer.weight * torch.exp(log_scale)[:, None] for layer, log_scale in zip(self.layers, self.log_scales)]
+
     def _network(self, hidden):
         """The MLP on scaled inputs (tensor or jet)."""
-        for layer in self.layers[:-1]:
-            hidden = jets.tanh(jets.linear(hidden, layer.weight, layer.bias))
-        last = self.layers[-1]
-        return jets.linear(hidden, last.weight, last.bias)
+        if self.fourier_features:
+            phase = jets.linear(hidden, self.fourier_matrix.to(jets.value(hidden).dtype), None)
+            hidden = jets.concatenate([hidden, jets.sin(phase), jets.cos(phase)])
+        weights = self._weights()
+        for layer, weight in zip(self.layers[:-1], weights[:-1]):
+            hidden = jets.tanh(jets.linear(hidden, weight, layer.bias))
+        return jets.linear(hidden, weights[-1], self.layers[-1].bias)
 
     def activate(self, a) -> Fields:
         """Output activations of SPEC section 4 on pre-activations ``a`` (..., 4)."""

@@ -43,6 +43,7 @@ from cfd.errors import SolverFailure
 from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
 from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
+from pinn.sampling import CollocationSampler
 from pinn.weighting import GradientNormBalance
 
 PHYSICS_TERMS = tuple(f"loss_{equation}" for equation in EQUATIONS)
@@ -102,6 +103,14 @@ class Preset:
       weights stay float64 after it); ``polish_resample``: a fresh draw of the polish's
       collocation points (and a fresh L-BFGS memory, since the objective changed) every
       that many iterations, 0 for one fixed draw.
+    * ``optimizer``: "adam" (paper) or "soap" (Vyas et al. 2024: Adam in the eigenbasis of
+      Shampoo's preconditioner, recomputed every ``soap_precondition_every`` steps;
+      ``pytorch_optimizer.SOAP`` with no weight decay, the same learning-rate schedule).
+    * ``fourier_features`` (count, 0: off) and ``fourier_sigma``; ``weight_factorisation``:
+      the network options of :class:`pinn.network.GranularPINN`.
+    * ``collocation_sampling``: "uniform" or "rad", residual-based adaptive draws
+      refreshed every ``rad_every`` steps with exponent ``rad_k`` and uniform share
+      ``rad_c`` (:mod:`pinn.sampling`).
     """
 
     name: str
@@ -121,6 +130,15 @@ class Preset:
     mirror: bool = False
     polish_dtype: str | None = None
     polish_resample: int = 0
+    optimizer: str = "adam"
+    soap_precondition_every: int = 10
+    fourier_features: int = 0
+    fourier_sigma: float = 1.0
+    weight_factorisation: bool = False
+    collocation_sampling: str = "uniform"
+    rad_every: int = 500
+    rad_k: float = 1.0
+    rad_c: float = 1.0
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -132,6 +150,10 @@ class Preset:
             return self.learning_rate * (self.final_learning_rate / self.learning_rate) ** progress
         raise ValueError(f"unknown learning-rate schedule {self.schedule!r}")
 
+
+#: Preset fields added after runs were first recorded (see :meth:`Budget.settings`).
+RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
+                     "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -170,15 +192,33 @@ METHOD_VARIANTS = {
     "gradnorm": {"loss_balance": "gradient_norm"},
     "mirror": {"mirror": True},
     "lbfgs64": {"polish_iterations": 1000, "polish_dtype": "float64", "polish_resample": 250},
+    "soap": {"optimizer": "soap"},
+    "fourier": {"fourier_features": 16},
+    "rwf": {"weight_factorisation": True},
+    "rad": {"collocation_sampling": "rad"},
+}
+
+
+#: One value of ``fast`` changed at a time (the learning rates keep their 100:1 decay),
+#: for re-choosing the recipe's own values by held-out probes (``pipeline.ablation
+#: --methods lr1e-3,...``). Not registered as presets: the ablation registers the ones
+#: it runs.
+SETTING_VARIANTS = {
+    "lr1e-3": {"learning_rate": 1e-3, "final_learning_rate": 1e-5},
+    "lr1e-2": {"learning_rate": 1e-2, "final_learning_rate": 1e-4},
+    "lr3e-2": {"learning_rate": 3e-2, "final_learning_rate": 3e-4},
+    "batch1024": {"batch_size": 1024},
+    "batch4096": {"batch_size": 4096},
+    "warmup2000": {"data_warmup": 2000},
 }
 
 
 def variant_preset(base: str, methods: tuple[str, ...]) -> Preset:
-    """The preset ``base`` with the :data:`METHOD_VARIANTS` named in ``methods`` switched on,
-    named ``base+m1+m2``."""
+    """The preset ``base`` with the :data:`METHOD_VARIANTS` (or :data:`SETTING_VARIANTS`)
+    named in ``methods`` switched on, named ``base+m1+m2``."""
     changes = {}
     for method in methods:
-        changes.update(METHOD_VARIANTS[method])
+        changes.update(METHOD_VARIANTS.get(method) or SETTING_VARIANTS[method])
     return dataclasses.replace(PRESETS[base], name="+".join((base, *methods)), **changes)
 
 
@@ -203,8 +243,15 @@ class Budget:
     max_wall_s: float | None = None
 
     def settings(self) -> dict:
-        """Everything that determines the result, for provenance and up-to-date checks."""
-        return {"budget": asdict(self), "preset": asdict(PRESETS[self.preset])}
+        """Everything that determines the result, for provenance and up-to-date checks.
+        The preset's fields of :data:`RECORDED_WHEN_SET` appear only when they differ from
+        their defaults, so that the runs made before those methods existed keep their keys."""
+        preset = asdict(PRESETS[self.preset])
+        defaults = {f.name: f.default for f in dataclasses.fields(Preset)}
+        for name in RECORDED_WHEN_SET:
+            if preset[name] == defaults[name]:
+                del preset[name]
+        return {"budget": asdict(self), "preset": preset}
 
 
 BUDGETS = {
@@ -227,7 +274,9 @@ BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], nam
 
 def network_options(preset: Preset) -> dict:
     """Keyword arguments of :class:`GranularPINN` that the preset decides."""
-    return {"temperature": preset.temperature_output, "mirror": preset.mirror}
+    return {"temperature": preset.temperature_output, "mirror": preset.mirror,
+            "fourier_features": preset.fourier_features, "fourier_sigma": preset.fourier_sigma,
+            "weight_factorisation": preset.weight_factorisation}
 
 
 def build_model(scene: Scene, preset: Preset, probe_theta=None,
@@ -443,7 +492,14 @@ def new_history() -> dict[str, list]:
 
 
 def make_optimizer(model: GranularPINN, preset: Preset) -> torch.optim.Optimizer:
-    return torch.optim.Adam(model.parameters(), lr=preset.learning_rate)
+    if preset.optimizer == "adam":
+        return torch.optim.Adam(model.parameters(), lr=preset.learning_rate)
+    if preset.optimizer == "soap":
+        from pytorch_optimizer import SOAP
+
+        return SOAP(model.parameters(), lr=preset.learning_rate, weight_decay=0.0,
+                    precondition_frequency=preset.soap_precondition_every)
+    raise ValueError(f"unknown optimizer {preset.optimizer!r} (preset {preset.name}): adam or soap")
 
 
 def _snapshot(model, optimizer, generator, step, lr_factor) -> dict:
@@ -625,6 +681,7 @@ def train(
     polish_start = total - min(preset.polish_iterations, total)
     polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile)
     weighting = make_weighting(preset, model, problem, total)
+    sampler = CollocationSampler(preset, model, problem, batch)
     step, lr_factor, wall_offset = 0, 1.0, 0.0
     history = new_history()
     if state is not None:
@@ -638,6 +695,8 @@ def train(
         history = copy.deepcopy(state["history"])
         if "weighting" in state:
             weighting.load_state_dict(state["weighting"])
+        if "sampler" in state:
+            sampler.load_state_dict(state["sampler"])
         if "polish_optimizer" in state:
             polish.load_state_dict(state)
 
@@ -661,6 +720,7 @@ def train(
             "iterations": total,
             **polish.state_dict(),
             **({"weighting": weighting.state_dict()} if weighting.state_dict() else {}),
+            **({"sampler": sampler.state_dict()} if sampler.state_dict() else {}),
         }
 
     def record_monitor() -> None:
@@ -703,7 +763,7 @@ def train(
             log["w_data"].append(w_data)
             for key in LOSS_TERMS:
                 log[key].append(float(terms[key].detach()))
-            for key, number in weighting.log_entries().items():
+            for key, number in {**weighting.log_entries(), **sampler.log_entries()}.items():
                 log.setdefault(key, []).append(float(number))
             if bar is not None:
                 bar.set_postfix({
@@ -766,11 +826,7 @@ def train(
                 w_data = 1.0
                 terms = warmup_terms(model, problem)
             else:
-                if batch is None:
-                    points = problem.collocation
-                else:
-                    index = torch.randint(n_collocation, (batch,), generator=generator)
-                    points = problem.collocation[index.to(problem.collocation.device)]
+                points = sampler.draw(step, generator)
                 terms, w_data = weighting.weigh(compute_terms(points), step, total, points=points)
             loss = terms["loss"]
             finite = bool(torch.isfinite(loss))

@@ -30,6 +30,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -71,6 +72,18 @@ def row_case(scene, out: Path, label: str, probes: str) -> stages.Case:
     return case
 
 
+def reuse_full_probe_model(source: stages.Case, target: stages.Case) -> None:
+    """Copy the seed-0 row's probes and full-probe model into a new seed's row, once:
+    ``--seed`` changes only the held-out split, so that model is the same (the stages'
+    own up-to-date checks accept the copy, or retrain if anything differs)."""
+    files = [source.probes_path, source.model_path, source.reconstruction_path, source.run_log_path]
+    if target.model_path.exists() or not all(path.is_file() for path in files):
+        return
+    target.run_dir.mkdir(parents=True, exist_ok=True)
+    for path in files:
+        io.write_bytes_atomic(path.read_bytes(), target.run_dir / path.name)
+
+
 def final_losses(model_path: Path) -> tuple[float, float]:
     """Unweighted physics sum and data loss, averaged over the last logged steps."""
     from pinn.training import PHYSICS_TERMS
@@ -86,6 +99,8 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
     case = row_case(scene, out, label + (f"_seed{seed}" if seed else ""), probes)
+    if seed:
+        reuse_full_probe_model(row_case(scene, out, label, probes), case)
     stages.stage_sample(case, seed=seed)
     stages.stage_train(case, budget=budget, progress=True)
     stages.stage_score(case)
@@ -125,9 +140,9 @@ def _commit() -> str:
 
 
 def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,
-                 probes: str, seed: int) -> tuple[Path, Path]:
+                 probes: str, seed: int, label: str = "") -> tuple[Path, Path]:
     directory.mkdir(parents=True, exist_ok=True)
-    stem = f"ablation_{scene}" + (f"_seed{seed}" if seed else "")
+    stem = f"ablation_{scene}" + (f"_{label}" if label else "") + (f"_seed{seed}" if seed else "")
     csv_path = directory / f"{stem}.csv"
     with open(csv_path, "w", newline="") as stream:
         writer = csv.DictWriter(stream, fieldnames=COLUMNS)
@@ -166,12 +181,108 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
     return csv_path, md_path
 
 
+def read_table(path: Path) -> dict[str, dict]:
+    """method -> row of one ablation CSV (numbers as floats, blanks as None)."""
+    rows = {}
+    with open(path, newline="") as stream:
+        for row in csv.DictReader(stream):
+            rows[row["method"]] = {key: (value if key in ("method", "verdict") else
+                                         float(value) if value not in ("", None) else None)
+                                   for key, value in row.items()}
+    return rows
+
+
+#: What each group of split tables holds, by its ``--label`` ("" for the methods).
+GROUPS = {
+    "values": "The `fast` recipe's own values, one changed at a time (learning rate with its 100:1 decay, "
+              "minibatch, data warm-up), over `fast` as it was before this choice.",
+    "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now.",
+}
+
+
+def split_tables(directory: Path, scene: str) -> dict[str, dict[int, dict]]:
+    """label -> held-out split -> table, from ``ablation_<scene>[_<label>][_seed<N>].csv``."""
+    pattern = re.compile(re.escape(f"ablation_{scene}") + r"(?:_(?P<label>(?!seed)[a-z]+))?(?:_seed(?P<seed>[0-9]+))?")
+    groups: dict[str, dict[int, dict]] = {}
+    for path in sorted(directory.glob(f"ablation_{scene}*.csv")):
+        match = pattern.fullmatch(path.stem)
+        if match:
+            groups.setdefault(match["label"] or "", {})[int(match["seed"] or 0)] = read_table(path)
+    return groups
+
+
+def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
+    """One group's rows side by side over the splits, judged by the held-out errors."""
+    splits = sorted(tables)
+    methods = list(tables[splits[0]]) + [m for split in splits[1:] for m in tables[split]
+                                         if m not in tables[splits[0]]]
+    base = methods[0]
+
+    def over(method, measured):
+        return float(math.exp(np.mean([math.log(tables[split][method]["heldout_geomean"]) for split in measured])))
+
+    def cell(value):
+        return "n/a" if value is None else f"{value:.0f}" if value >= 100 else f"{value:.3g}"
+
+    lines = ["Split tables: " + ", ".join(f"`{stem}{'' if split == 0 else f'_seed{split}'}.md`" for split in splits)
+             + ".", "",
+             "| method | wall_s | l2_u_z | l2_eps_s | l2_theta_s | "
+             + " | ".join(f"heldout split {split}" for split in splits) + " | both | verdict |",
+             "|" + "---|" * (7 + len(splits))]
+    for method in methods:
+        measured = [split for split in splits if method in tables[split] and base in tables[split]]
+        if not measured:
+            continue
+        first = tables[measured[0]][method]
+        both = over(method, measured)
+        change = both / over(base, measured) - 1.0
+        each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
+        word = ("baseline" if method == base
+                else "mixed" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
+                else "helps" if change < -VERDICT_MARGIN
+                else "hurts" if change > VERDICT_MARGIN else "no clear change")
+        verdict = word if method == base else f"{word} ({100 * change:+.0f} %)"
+        held = [cell(tables[split][method]["heldout_geomean"]) if method in tables[split] else "not run"
+                for split in splits]
+        lines.append(f"| {method} | " + " | ".join(cell(first.get(key)) for key in
+                                                    ("wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"))
+                     + " | " + " | ".join(held) + f" | {cell(both)} | {verdict} |")
+    return lines
+
+
+def summarise(directory: Path, scene: str, out: Path) -> Path:
+    """``out`` (``ablation_pipe.md``, SPEC section 7): every group of split tables
+    (:func:`split_tables`), each row over the splits that measured it, judged by the
+    geometric mean of its held-out geometric means against the group's first row over
+    the same splits."""
+    groups = split_tables(directory, scene)
+    if not groups:
+        raise SystemExit(f"{directory / f'ablation_{scene}.csv'}: not found; run the ablation first")
+    lines = [
+        f"# Ablation of the PINN recipe and methods, scene `{scene}`", "",
+        "Rows measured by `python -m pipeline.ablation` (one table per held-out split, `--seed`), "
+        "summarised by `python -m pipeline.ablation --summarise`. Each row is the group's first row with "
+        "the named methods or values changed, the same iterations and seed. `heldout split N` is the "
+        "geometric mean over u_x, u_z, eps_s, theta_s of the held-out probe L2 of a model trained on the "
+        "other 7/8 of the probes; `both` is the geometric mean over the splits that measured the row, and "
+        "the verdict compares it with the first row's over the same splits, at a "
+        f"{100 * VERDICT_MARGIN:.0f} % margin; \"mixed\": one split better and another worse, each beyond "
+        "the margin (the change is then not read as either). The full-field L2 (`l2_*`, the full-probe model) is the "
+        "test-set score: shown, never used to choose.", ""]
+    for label in sorted(groups, key=lambda name: (name not in GROUPS, list(GROUPS).index(name)
+                                                  if name in GROUPS else 0, name)):
+        stem = f"ablation_{scene}" + (f"_{label}" if label else "")
+        lines += [f"## {GROUPS.get(label, f'Group `{label}`.')}", ""] + group_lines(groups[label], stem) + [""]
+    out.write_text("\n".join(lines).rstrip() + "\n")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    from pinn.training import BUDGETS, METHOD_VARIANTS
+    from pinn.training import BUDGETS, METHOD_VARIANTS, SETTING_VARIANTS
 
     parser = argparse.ArgumentParser(prog="python -m pipeline.ablation", description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="pipe_coarse")
-    parser.add_argument("--out", required=True, type=Path, help="results tree of the runs")
+    parser.add_argument("--out", type=Path, help="results tree of the runs (required unless --summarise)")
     parser.add_argument("--probes", default="heights8")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=BUDGETS["default"].iterations)
@@ -180,7 +291,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--combine", action="append", default=[],
                         help="a row with several methods on, e.g. logtheta+mirror (repeatable)")
     parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
+    parser.add_argument("--label", default="",
+                        help="a group name for the tables: ablation_<scene>_<label>[_seed<N>]")
+    parser.add_argument("--summarise", action="store_true",
+                        help="only write <table-dir>/ablation_pipe.md from the split tables of --scene")
     args = parser.parse_args(argv)
+    if not re.fullmatch(r"(?!seed)[a-z]*", args.label):
+        parser.error(f"--label {args.label}: lower-case letters only, not starting with 'seed'")
+    if args.summarise:
+        print(f"ablation: wrote {summarise(args.table_dir, args.scene, args.table_dir / 'ablation_pipe.md')}")
+        return 0
+    if args.out is None:
+        parser.error("--out is required")
     os.environ.setdefault("GRANULAR_PINN_THREADS", "1")
 
     from cfd.scene import load_scene
@@ -193,14 +315,15 @@ def main(argv: list[str] | None = None) -> int:
         stages.stage_reference(base, resume=False, progress=True)
     variants = [()] + [(m,) for m in args.methods.split(",") if m] + [tuple(c.split("+")) for c in args.combine]
     for variant in variants:
-        unknown = [m for m in variant if m not in METHOD_VARIANTS]
+        unknown = [m for m in variant if m not in METHOD_VARIANTS and m not in SETTING_VARIANTS]
         if unknown:
-            raise SystemExit(f"unknown method(s) {unknown}; known: {', '.join(METHOD_VARIANTS)}")
+            raise SystemExit(f"unknown method(s) {unknown}; known: "
+                             f"{', '.join([*METHOD_VARIANTS, *SETTING_VARIANTS])}")
     # the runs' directory is this machine's; the table names the commit instead
     command = "python -m pipeline.ablation " + " ".join(
         [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}",
          f"--iterations {args.iterations}", f"--methods {args.methods}"]
-        + [f"--combine {c}" for c in args.combine])
+        + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else []))
     rows = []
     for variant in variants:
         started = time.perf_counter()
@@ -208,8 +331,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ablation: {rows[-1]['method']} done in {time.perf_counter() - started:.0f} s: "
               f"held-out geomean {rows[-1]['heldout_geomean']:.3g}", flush=True)
         verdicts(rows)
-        write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed)
-    for path in write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed):
+        write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed, args.label)
+    for path in write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed,
+                             args.label):
         print(f"ablation: wrote {path}")
     return 0
 

@@ -17,7 +17,7 @@ from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 4
+REPORT_VERSION = 5
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -78,9 +78,9 @@ def _seconds(value) -> str:
     return f"{value:.0f} s ({value / 60:.1f} min)" if value >= 60 else f"{value:.1f} s"
 
 
-def run_table(case, probes: str) -> list[str]:
-    """What was run for one probe strategy, as a Markdown table."""
-    member = case.with_probes(probes)
+def run_table(case, member) -> list[str]:
+    """What was run for one probe strategy (``member``: its run's case), as a Markdown table."""
+    probes = member.probes
     scores = json.loads(member.scores_path.read_text())
     log = json.loads(member.run_log_path.read_text()) if member.run_log_path.is_file() else {}
     stages = log.get("stages", {})
@@ -119,14 +119,30 @@ def run_table(case, probes: str) -> list[str]:
     return lines
 
 
-def score_tables(probes: str, scores: dict) -> list[str]:
-    """The full-field and per-height L2 tables, beside the paper's figures."""
+def score_tables(probes: str, scores: dict, noise: bool = False) -> list[str]:
+    """The full-field and per-height L2 tables, beside the paper's figures (its
+    noise-free ones for a noisy run: the paper has no noisy case), and the median and
+    range over the seeds when ``scores["seeds"]`` holds several."""
     paper_full = PAPER_FULL_FIELD.get(probes, {})
-    lines = [f"Full-field L2 relative error (paper: {'its ' + probes + ' case' if paper_full else 'no figures for this case'}):", "",
-             "| quantity | this run | paper |", "|---|---|---|"]
+    seeds = scores.get("seeds")
+    paper_label = ("its noise-free " if noise else "its ") + probes + " case" if paper_full else \
+        "no figures for this case"
+    head = "| quantity | this run (seed 0) |" + (f" median of {len(seeds['seeds'])} seeds [min, max] |"
+                                                if seeds else "") + " paper |"
+    lines = [f"Full-field L2 relative error (paper: {paper_label}):", "", head,
+             "|---|---|" + ("---|" if seeds else "") + "---|"]
     for name in io.SCORED:
-        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} | "
+        spread = ""
+        if seeds:
+            entry = seeds["full_field"].get(name) or {}
+            spread = (f" {_number(entry.get('median'))} [{_number(entry.get('min'))}, "
+                      f"{_number(entry.get('max'))}] |")
+        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} |{spread} "
                      f"{_number(paper_full.get(name)) if name in paper_full else ''} |")
+    if seeds:
+        lines += ["", f"Seeds {', '.join(str(seed) for seed in seeds['seeds'])}: the same probes"
+                  + (" (the noise is drawn from each seed)" if noise else "")
+                  + ", the network's initial weights and the collocation draws from the seed."]
     paper_heights = PAPER_HEIGHTS.get(probes, {})
     heights = list(scores["heights"])
     lines += ["", "At the analysis heights (never supervised; paper's range over the four heights):", "",
@@ -145,13 +161,20 @@ def validation_lines(probes: str, scores: dict, validation: dict | None) -> list
     errors of ``validation.json`` (what a user without the reference can see)."""
     reached = scores.get("time_to_paper_s") or {}
     paper = PAPER_FULL_FIELD.get(probes, {})
+    seeds = (scores.get("seeds") or {}).get("time_to_paper_s")
     lines = []
     if paper:
         lines += ["Training wall time at which the full-field L2 first reached the paper's figure "
                   "(`time_to_paper_s`; never: not within the budget):", "",
-                  "| `u_z` | `eps_s` | `theta_s` |", "|---|---|---|",
-                  "| " + " | ".join("never" if reached.get(name) is None else _seconds(reached[name])
-                                   for name in ("u_z", "eps_s", "theta_s")) + " |", ""]
+                  "| | `u_z` | `eps_s` | `theta_s` |", "|---|---|---|---|",
+                  "| seed 0 | " + " | ".join("never" if reached.get(name) is None else _seconds(reached[name])
+                                            for name in ("u_z", "eps_s", "theta_s")) + " |"]
+        if seeds:
+            count = len(scores["seeds"]["seeds"])
+            lines.append(f"| median of {count} seeds (seeds that reached it) | " + " | ".join(
+                ("never" if seeds[name]["median_s"] is None else _seconds(seeds[name]["median_s"]))
+                + f" ({seeds[name]['seeds_reached']} of {count})" for name in ("u_z", "eps_s", "theta_s")) + " |")
+        lines.append("")
     if validation is not None:
         split, held = validation["split"], validation["held_out_l2"]
         lines += [f"Held-out probe validation (`validation.json`): a second PINN trained on {split['fit']} "
@@ -161,8 +184,9 @@ def validation_lines(probes: str, scores: dict, validation: dict | None) -> list
     return lines
 
 
-def render_report(case, strategies: list[str]) -> str:
-    """The Markdown text of ``<case>/report.md``."""
+def render_report(case, members: list) -> str:
+    """The Markdown text of ``<case>/report.md``, one section for each run of ``members``
+    (:func:`pipeline.stages.scored_runs`)."""
     lines = [
         f"# Reconstruction report: `{case.name}`",
         "",
@@ -174,17 +198,18 @@ def render_report(case, strategies: list[str]) -> str:
         f"to reproduce. Analysis heights: {', '.join(str(h) for h in ANALYSIS_HEIGHTS)} m.",
         "",
     ]
-    for probes in strategies:
-        member = case.with_probes(probes)
+    for member in members:
+        probes, noise = member.probes, member.variant.startswith("_noise")
         scores = json.loads(member.scores_path.read_text())
-        lines += [f"## `{probes}`", "", "What was run:", ""]
-        lines += run_table(case, probes)
-        lines += [""] + score_tables(probes, scores) + [""]
+        title = f"`{probes}`" + (f", probe noise {member.variant[len('_noise'):]}" if noise else "")
+        lines += [f"## {title}", "", "What was run:", ""]
+        lines += run_table(case, member)
+        lines += [""] + score_tables(probes, scores, noise) + [""]
         validation = json.loads(member.validation_path.read_text()) if member.validation_path.is_file() else None
         lines += validation_lines(probes, scores, validation)
         manifest = member.figures_dir / "manifest.json"
         present = json.loads(manifest.read_text()).get("figures", []) if manifest.is_file() else []
         for name, caption in FIGURE_CAPTIONS:
             if name in present:
-                lines += [f"![{caption}]({probes}/figures/{name})", "", f"*{caption}.*", ""]
+                lines += [f"![{caption}]({member.run_dir.name}/figures/{name})", "", f"*{caption}.*", ""]
     return "\n".join(lines).rstrip() + "\n"

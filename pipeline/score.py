@@ -9,6 +9,8 @@ so that a score never depends on how a file stored them.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import xarray as xr
 
@@ -43,6 +45,34 @@ def time_to_paper(monitor_wall_s, l2_history: dict, probes: str) -> dict[str, fl
             result[name] = float(np.asarray(monitor_wall_s)[below[0]])
     return result
 
+
+def spread(values) -> tuple[float | None, float | None, float | None]:
+    """(median, min, max) of the values that are not None; (None, None, None) if none are."""
+    present = [float(v) for v in values if v is not None]
+    if not present:
+        return None, None, None
+    return float(np.median(present)), min(present), max(present)
+
+
+def seed_spread(members: dict[int, dict]) -> dict:
+    """What several seeds of one case give (``scores.json["seeds"]``): for every scored
+    quantity the median, min and max of the full-field L2; for u_z, eps_s, theta_s how
+    many seeds reached the paper's figure and the median time to it, a seed that never
+    reached it counting as later than any (None when the median seed never did).
+    ``members``: seed -> that seed's scores."""
+    seeds = sorted(members)
+    full = {}
+    names = sorted({name for scores in members.values() for name in scores["full_field"]})
+    for name in names:
+        median, low, high = spread(members[seed]["full_field"].get(name) for seed in seeds)
+        full[name] = {"median": median, "min": low, "max": high}
+    reached = {}
+    for name in ("u_z", "eps_s", "theta_s"):
+        times = [(members[seed].get("time_to_paper_s") or {}).get(name) for seed in seeds]
+        middle = float(np.median([math.inf if t is None else float(t) for t in times]))
+        reached[name] = {"seeds_reached": sum(t is not None for t in times),
+                         "median_s": None if math.isinf(middle) else middle}
+    return {"seeds": seeds, "full_field": full, "time_to_paper_s": reached}
 
 
 def l2_relative_error(predicted, reference) -> float:

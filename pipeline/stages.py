@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -116,6 +117,22 @@ class Case:
 def variant_name(seed: int, noise: float) -> str:
     """The run-directory suffix of a seed and a noise level (none for 0 and 0)."""
     return (f"_noise{noise:g}" if noise else "") + (f"_seed{seed}" if seed else "")
+
+
+def seed_siblings(case: Case) -> dict[int, Case]:
+    """The other seeds of a seed-0 run that have been scored: seed -> its case (run
+    directories ``<probes>[_noise<r>]_seed<N>`` beside this one); none for a run that is
+    itself another seed's."""
+    if "_seed" in case.variant or not case.case_dir.is_dir():
+        return {}
+    pattern = re.compile(re.escape(case.run_dir.name) + r"_seed([1-9][0-9]*)")
+    found = {}
+    for path in case.case_dir.iterdir():
+        match = pattern.fullmatch(path.name)
+        if match and (path / "scores.json").is_file():
+            found[int(match.group(1))] = Case(case.scene, case.results, case.probes, case.external_reference,
+                                              case.name_map, f"{case.variant}_seed{match.group(1)}")
+    return dict(sorted(found.items()))
 
 
 def case_from_args(args: argparse.Namespace) -> Case:
@@ -378,13 +395,16 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
 def stage_score(case: Case) -> bool:
     """``scores.json`` (SPEC sections 5 and 7)."""
     from pipeline.figures import read_history
-    from pipeline.score import score, time_to_paper
+    from pipeline.score import score, seed_spread, time_to_paper
 
     _require(case.reference_path, "cfd")
     _require(case.reconstruction_path, "train")
-    # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record
-    key = io.settings_sha256(stage="score", layout=2, reference=io.file_sha256(case.reference_path),
-                             reconstruction=io.file_sha256(case.reconstruction_path))
+    # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record;
+    # layout 3: and, for a seed-0 run with other seeds beside it, their spread
+    siblings = seed_siblings(case)
+    key = io.settings_sha256(stage="score", layout=3, reference=io.file_sha256(case.reference_path),
+                             reconstruction=io.file_sha256(case.reconstruction_path),
+                             seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()})
     if _recorded_key(case.scores_path) == key:
         say(f"score     up to date   {case.scores_path}")
         return False
@@ -400,6 +420,9 @@ def stage_score(case: Case) -> bool:
             scores["wall_s"] = float(history["wall_s"][-1])
         if scores["iterations"] is None and history.get("iteration") is not None:
             scores["iterations"] = int(history["iteration"][-1])
+    if siblings:
+        scores["seeds"] = seed_spread({0: scores, **{seed: json.loads(member.scores_path.read_text())
+                                                     for seed, member in siblings.items()}})
     scores.update({"scene": case.scene.name, "probes": case.probes, KEY: key})
     io.write_bytes_atomic((json.dumps(scores, indent=2) + "\n").encode(), case.scores_path)
     full = scores["full_field"]
@@ -453,18 +476,36 @@ def scored_strategies(case: Case) -> list[str]:
     return [probes for probes in STRATEGIES if case.with_probes(probes).scores_path.is_file()]
 
 
+def scored_runs(case: Case) -> list[Case]:
+    """The seed-0 runs of this case that have a ``scores.json``: each probe strategy in
+    study order, noise-free first, then its noisy runs (``<probes>_noise<r>``) by noise."""
+    from pipeline.sample import STRATEGIES
+
+    runs = []
+    for probes in STRATEGIES:
+        member = case.with_probes(probes).with_variant(0, 0.0)
+        noisy = []
+        if case.case_dir.is_dir():
+            for path in case.case_dir.glob(f"{probes}_noise*"):
+                match = re.fullmatch(re.escape(probes) + r"_noise([0-9.e+-]+)", path.name)
+                if match and (path / "scores.json").is_file():
+                    noisy.append(float(match.group(1)))
+        runs += [run for run in [member] + [member.with_variant(0, noise) for noise in sorted(noisy)]
+                 if run.scores_path.is_file()]
+    return runs
+
+
 def stage_report(case: Case) -> bool:
-    """``<case>/report.md``, over every probe strategy of the case that has scores."""
+    """``<case>/report.md``, over every seed-0 run of the case that has scores."""
     from pipeline import report
 
-    strategies = scored_strategies(case)
-    if not strategies:
+    members = scored_runs(case)
+    if not members:
         raise BadInput(f"{case.scores_path}: not found; run `pipeline run score` (or `pipeline run all`) first")
     parts = []
-    for probes in strategies:
-        member = case.with_probes(probes)
+    for member in members:
         manifest = member.figures_dir / "manifest.json"
-        parts.append([probes, io.file_sha256(member.scores_path),
+        parts.append([member.run_dir.name, io.file_sha256(member.scores_path),
                       io.file_sha256(manifest) if manifest.is_file() else None,
                       io.file_sha256(member.validation_path) if member.validation_path.is_file() else None,
                       # what ran and when, not the remembered checks, which change without a run
@@ -473,7 +514,7 @@ def stage_report(case: Case) -> bool:
     if _recorded_key(case.report_path) == key:
         say(f"report    up to date   {case.report_path}")
         return False
-    text = report.render_report(case, strategies)
+    text = report.render_report(case, members)
     io.write_bytes_atomic((text + f"\n<!-- {KEY}: {key} -->\n").encode(), case.report_path)
     say(f"report    wrote        {case.report_path}")
     return True
@@ -510,7 +551,8 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
         if action():
             ran += 1
             _log_stage(case, stage, time.perf_counter() - started, extra)
-    if report and stage_report(case):
+    # the report covers the seed-0 runs (with the other seeds' spread): none yet, none to write
+    if report and scored_runs(case) and stage_report(case):
         ran += 1
     return ran
 
@@ -641,8 +683,8 @@ def main(args: argparse.Namespace) -> int:
         stage_score(case)
         return 0
     if args.stage == "report":
-        for probes in scored_strategies(case):
-            stage_figures(case.with_probes(probes))
+        for member in scored_runs(case):
+            stage_figures(member)
         stage_report(case)
         return 0
     if args.stage == "all":

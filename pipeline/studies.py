@@ -31,6 +31,7 @@ import numpy as np
 from cfd.errors import BadInput
 from pipeline import io, stages
 from pipeline.sample import STRATEGIES
+from pipeline.score import spread
 
 #: Quantities the study tables show, in order.
 SHOWN = io.SCORED
@@ -132,13 +133,6 @@ def parse_noise(text: str | None) -> list[float]:
     return sorted(set(levels))
 
 
-def _spread(values: list[float | None]) -> tuple[float | None, float | None, float | None]:
-    present = [v for v in values if v is not None]
-    if not present:
-        return None, None, None
-    return float(np.median(present)), float(min(present)), float(max(present))
-
-
 def sparsity(args: argparse.Namespace) -> int:
     case = stages.case_from_args(args)
     count = int(getattr(args, "seeds", 1))
@@ -176,7 +170,7 @@ def sparsity(args: argparse.Namespace) -> int:
             for region in ("full field", "analysis heights (mean)"):
                 cells = []
                 for name in SHOWN:
-                    median, low, high = _spread([runs[(probes, seed, noise)][1][region][name] for seed in seeds])
+                    median, low, high = spread([runs[(probes, seed, noise)][1][region][name] for seed in seeds])
                     summary[(probes, noise, region, name)] = (median, low, high)
                     if median is None:
                         cells.append("n/a")
@@ -205,10 +199,10 @@ def _sparsity_plot(summary: dict, noises: list[float], path: Path, title: str) -
     colours = plt.cm.viridis(np.linspace(0.0, 0.9, len(STRATEGIES)))
     for ax, noise in zip(axes[:, 0], noises):
         for index, (probes, colour) in enumerate(zip(STRATEGIES, colours)):
-            spread = [summary[(probes, noise, "full field", n)] for n in SHOWN]
-            median = np.array([np.nan if m is None else m for m, _, _ in spread])
-            low = np.array([np.nan if m is None else m - lo for m, lo, _ in spread])
-            high = np.array([np.nan if m is None else hi - m for m, _, hi in spread])
+            triples = [summary[(probes, noise, "full field", n)] for n in SHOWN]
+            median = np.array([np.nan if m is None else m for m, _, _ in triples])
+            low = np.array([np.nan if m is None else m - lo for m, lo, _ in triples])
+            high = np.array([np.nan if m is None else hi - m for m, _, hi in triples])
             ax.bar(np.arange(len(SHOWN)) + (index - (len(STRATEGIES) - 1) / 2) * width, median, width=width,
                    color=colour, label=probes, yerr=[low, high], capsize=2, error_kw={"elinewidth": 0.8})
         ax.set_yscale("log")

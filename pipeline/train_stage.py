@@ -397,13 +397,16 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
 
 
 def load_model(path: Path, scene: Scene) -> GranularPINN:
-    """The trained network from a model.h5, with the output options (log temperature,
-    mirror symmetry) its recorded preset chose; a preset recorded without them (older
-    files) is the paper's network."""
+    """The trained network from a model.h5, with the network options (log temperature,
+    mirror symmetry, Fourier features, weight factorisation) its recorded preset chose;
+    a preset recorded without them (older files) is the paper's network."""
     state, attrs = read_checkpoint(path)
     preset = json.loads(attrs.get("settings_json") or "{}").get("preset", {})
     model = GranularPINN.for_scene(scene, temperature=preset.get("temperature_output", "softplus"),
-                                   mirror=bool(preset.get("mirror", False)))
+                                   mirror=bool(preset.get("mirror", False)),
+                                   fourier_features=int(preset.get("fourier_features", 0)),
+                                   fourier_sigma=float(preset.get("fourier_sigma", 1.0)),
+                                   weight_factorisation=bool(preset.get("weight_factorisation", False)))
     model.load_state_dict(state["model"])
     return model
 

@@ -27,3 +27,28 @@ def test_verdict_follows_the_held_out_errors_against_the_full_field(tmp_path):
     assert [r["method"] for r in read] == ["fast", "fast+a", "fast+b", "fast+c"]
     assert list(read[0])[:6] == ["method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"]
     assert "decided by `heldout_geomean` only" in md_path.read_text()
+
+
+def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):
+    """Split 1 is harder for every row; a row run on split 0 alone is compared with the
+    baseline's split 0, not with the baseline's mean over both."""
+    for seed, rows in ((0, [row("fast", 0.10, 0.05), row("fast+a", 0.05, 0.05), row("fast+b", 0.10, 0.01)]),
+                       (1, [row("fast", 0.40, 0.05), row("fast+a", 0.20, 0.05)])):
+        ablation.verdicts(rows)
+        ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", seed)
+    values = {0: [row("fast", 0.30, 0.05), row("fast+lr1e-2", 0.15, 0.05), row("fast+lr3e-2", 0.10, 0.05)],
+              1: [row("fast", 0.30, 0.05), row("fast+lr3e-2", 0.36, 0.05)]}
+    for seed, rows in values.items():
+        ablation.verdicts(rows)
+        ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", seed, "values")
+    text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
+    values_part, methods_part = text.split("## The methods")
+    assert "| fast+lr1e-2 |" in values_part and "helps (-50 %)" in values_part
+    # -67 % on one split, +20 % on the other: better over both, but not read as a help
+    assert "| 0.1 | 0.36 | 0.19 | mixed (-37 %) |" in values_part
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in methods_part.splitlines()
+             if line.startswith("| fast")}
+    assert lines["fast"].endswith("| 0.1 | 0.4 | 0.2 | baseline |")
+    assert lines["fast+a"].endswith("| 0.05 | 0.2 | 0.1 | helps (-50 %) |")
+    # better full field, same held-out error on its one split: no change, whatever the mean over both says
+    assert lines["fast+b"].endswith("| 0.1 | not run | 0.1 | no clear change (+0 %) |")

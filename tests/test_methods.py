@@ -60,6 +60,18 @@ def same_weights(a: GranularPINN, b: GranularPINN) -> bool:
     return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
 
 
+def resumes_exactly(preset: Preset, monkeypatch, straight: GranularPINN, stop_after: int) -> bool:
+    """Stopped after ``stop_after`` of 30 steps and resumed from its last checkpoint into
+    differently initialised weights, the run ends on ``straight``'s weights bit for bit."""
+    saved = []
+    run(preset, monkeypatch, stop_after=stop_after, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    problem = small_problem()
+    resumed = small_model(preset, problem, seed=9)
+    budget = Budget("test", preset.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    return same_weights(straight, resumed)
+
+
 # -- off changes nothing ------------------------------------------------------------------
 def test_the_papers_preset_has_every_method_off():
     paper = PRESETS["paper"]
@@ -75,6 +87,9 @@ def test_the_papers_preset_has_every_method_off():
     {"balance_every": 7, "balance_alpha": 0.5},       # settings of a balance that is off
     {"polish_resample": 3},                          # resampling a polish that does not run
     {"polish_dtype": "float64"},                     # precision of a polish that does not run
+    {"soap_precondition_every": 3},                  # SOAP's setting, with Adam
+    {"rad_every": 3, "rad_k": 2.0, "rad_c": 0.0},    # RAD's settings, with uniform draws
+    {"fourier_sigma": 3.0},                          # sigma of Fourier features that are off
 ])
 def test_settings_of_a_method_that_is_off_change_nothing(monkeypatch, idle):
     reference, _ = run(BASE, monkeypatch)
@@ -141,7 +156,9 @@ def test_log_temperature_output_by_hand():
 
 
 @pytest.mark.parametrize("options", [{"temperature": "log"}, {"mirror": True},
-                                     {"temperature": "log", "mirror": True}])
+                                     {"temperature": "log", "mirror": True},
+                                     {"fourier_features": 6}, {"weight_factorisation": True},
+                                     {"fourier_features": 6, "weight_factorisation": True, "mirror": True}])
 def test_jet_residuals_equal_autograd_residuals_with_the_options(options):
     model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(3), **options).double()
     if options.get("temperature") == "log":
@@ -170,6 +187,42 @@ def test_log_temperature_training_lowers_the_loss(monkeypatch):
     _, result = run(dataclasses.replace(BASE, name="log", temperature_output="log"), monkeypatch)
     log = result.state["history"]["log"]
     assert log["loss"][-1] < log["loss"][6]  # physics phase starts at step 6
+
+
+# -- Fourier features and random weight factorisation -------------------------------------
+def test_fourier_features_are_the_raw_inputs_and_their_sines_and_cosines_by_hand():
+    """With B set by hand, the network equals the plain MLP of the same weights fed
+    [s, sin(B s), cos(B s)] computed here directly; its B is N(0, sigma^2) and a buffer."""
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(2), fourier_features=2,
+                                   fourier_sigma=0.5).double()
+    assert "fourier_matrix" in dict(model.named_buffers()) and model.layers[0].in_features == 6
+    with torch.no_grad():
+        model.fourier_matrix.copy_(torch.tensor([[1.0, 0.0], [0.5, -2.0]]))
+    points = torch.tensor([[0.03, 0.21], [-0.06, 0.84]], dtype=torch.float64)
+    s = points * model.input_scale + model.input_offset
+    phase = torch.stack([s[:, 0], 0.5 * s[:, 0] - 2.0 * s[:, 1]], dim=1)
+    hidden = torch.cat([s, torch.sin(phase), torch.cos(phase)], dim=1)
+    for layer in model.layers[:-1]:
+        hidden = torch.tanh(layer(hidden))
+    assert torch.allclose(model.preactivations(points), model.layers[-1](hidden), rtol=1e-14, atol=1e-15)
+    draw = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(0), fourier_features=4000,
+                                  fourier_sigma=0.5).fourier_matrix
+    assert float(draw.mean()) == pytest.approx(0.0, abs=0.02) and float(draw.std()) == pytest.approx(0.5, rel=0.03)
+
+
+def test_weight_factorisation_starts_as_the_plain_network_and_trains_its_scales(monkeypatch):
+    plain = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(7)).double()
+    factored = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(7),
+                                      weight_factorisation=True).double()
+    points = torch.tensor([[0.02, 0.4], [-0.05, 0.1]], dtype=torch.float64)
+    # the same Xavier draw, W = exp(s) V to float32 rounding of V
+    assert torch.allclose(plain.preactivations(points), factored.preactivations(points), rtol=1e-5, atol=1e-6)
+    scales = torch.cat([s.detach() for s in factored.log_scales])
+    assert float(scales.mean()) == pytest.approx(1.0, abs=0.02) and 0.07 < float(scales.std()) < 0.13
+    preset = dataclasses.replace(BASE, name="rwf", weight_factorisation=True)
+    model, _ = run(preset, monkeypatch)
+    assert not torch.equal(torch.cat([s.detach() for s in model.log_scales]),
+                           torch.cat([s.detach() for s in small_model(preset, small_problem()).log_scales]))
 
 
 # -- mirror symmetry ----------------------------------------------------------------------
@@ -239,13 +292,7 @@ def test_gradient_norm_training_records_weights_and_resumes_exactly(monkeypatch)
     # estimate; the moving average keeps it near 1
     assert 0.5 < sum(1.0 / w for w in weights.values()) < 2.0
 
-    saved = []
-    run(preset, monkeypatch, stop_after=17, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
-    problem = small_problem()
-    resumed = small_model(preset, problem, seed=9)
-    budget = Budget("test", preset.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
-    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
-    assert same_weights(straight, resumed)
+    assert resumes_exactly(preset, monkeypatch, straight, stop_after=17)
 
 
 def test_gradient_norm_balance_needs_a_physics_step_before_the_polish(monkeypatch):
@@ -331,3 +378,90 @@ def test_polish_line_search_has_room_to_backtrack():
     for _ in range(60):
         polisher.step(closure)
     assert w.detach().tolist() == pytest.approx([1.0, 1.0], abs=1e-3)
+
+
+# -- SOAP -------------------------------------------------------------------------------
+def test_soap_follows_the_schedule_lowers_the_loss_and_resumes_exactly(monkeypatch):
+    """SOAP (pytorch_optimizer) in place of Adam: another trajectory, the preset's
+    learning rate at every step, the loss down, and a checkpoint that carries its
+    preconditioner so that a resumed run ends on the same weights bit for bit."""
+    preset = dataclasses.replace(BASE, name="soap", optimizer="soap", soap_precondition_every=4)
+    adam, _ = run(BASE, monkeypatch)
+    straight, result = run(preset, monkeypatch)
+    assert not same_weights(adam, straight)
+    log = result.state["history"]["log"]
+    assert log["learning_rate"][20] == pytest.approx(preset.learning_rate_at(20, 30))
+    assert log["loss"][-1] < log["loss"][6]
+
+    assert resumes_exactly(preset, monkeypatch, straight, stop_after=17)
+
+
+def test_an_unknown_optimizer_is_named():
+    problem = small_problem()
+    preset = dataclasses.replace(BASE, name="odd", optimizer="sgd")
+    with pytest.raises(ValueError, match="unknown optimizer 'sgd'"):
+        training.make_optimizer(small_model(preset, problem), preset)
+
+
+# -- residual-based adaptive sampling (RAD) ----------------------------------------------
+def test_rad_density_by_hand():
+    from pinn.sampling import rad_density
+
+    # e / mean(e) + c = (0, 0.75, 2.25) + 1, normalised by their sum 6
+    density = rad_density(torch.tensor([0.0, 1.0, 3.0]), k=1.0, c=1.0)
+    assert torch.allclose(density, torch.tensor([1.0, 1.75, 3.25], dtype=torch.float64) / 6.0, rtol=1e-15)
+    # k = 2: e^2 / mean(e^2) = (0, 0.3, 2.7); c = 0 leaves only the residual's share
+    assert torch.allclose(rad_density(torch.tensor([0.0, 1.0, 3.0]), k=2.0, c=0.0),
+                          torch.tensor([0.0, 0.1, 0.9], dtype=torch.float64), rtol=1e-15)
+    # a non-finite residual counts as the largest finite one; no residual at all is uniform
+    assert torch.equal(rad_density(torch.tensor([1.0, float("nan"), 3.0]), 1.0, 0.0),
+                       rad_density(torch.tensor([1.0, 3.0, 3.0]), 1.0, 0.0))
+    assert torch.allclose(rad_density(torch.zeros(4), 1.0, 1.0), torch.full((4,), 0.25, dtype=torch.float64))
+
+
+def test_rad_draws_the_points_of_large_residual_more_often():
+    from pinn.sampling import CollocationSampler, residual_magnitude
+
+    problem = small_problem(collocation=400)
+    preset = dataclasses.replace(BASE, name="rad", collocation_sampling="rad", rad_k=2.0, rad_c=0.0)
+    model = small_model(preset, problem)
+    sampler = CollocationSampler(preset, model, problem, batch=20000)
+    drawn = sampler.draw(0, torch.Generator().manual_seed(0))
+    magnitude = residual_magnitude(model, problem.collocation, SCENE)
+    order = torch.argsort(magnitude)
+    counts = (drawn[:, None, :] == problem.collocation[None, :, :]).all(-1).sum(0).to(torch.float64)
+    low, high = counts[order[:40]].mean(), counts[order[-40:]].mean()
+    # expected counts 20000 p with p = e^2 / sum(e^2): the top decile drawn more than the bottom, as p says
+    expected = 20000 * magnitude.to(torch.float64) ** 2 / float((magnitude.to(torch.float64) ** 2).sum())
+    assert torch.allclose(sampler.density, expected / 20000, rtol=1e-6)
+    assert float(high) > 1.5 * float(low)
+    for decile in (order[:40], order[-40:]):
+        assert float(counts[decile].sum()) == pytest.approx(float(expected[decile].sum()), rel=0.1)
+
+
+def test_rad_training_refreshes_records_and_resumes_exactly(monkeypatch):
+    preset = dataclasses.replace(BASE, name="rad", collocation_sampling="rad", rad_every=5)
+    uniform, _ = run(BASE, monkeypatch)
+    straight, result = run(preset, monkeypatch)
+    assert not same_weights(uniform, straight)
+    log = result.state["history"]["log"]
+    assert len(log["rad_peak"]) == len(log["step"]) - 6 and all(peak > 1.0 for peak in log["rad_peak"])
+    assert result.state["sampler"]["updated_at"] == 26  # physics from step 6, refreshed every 5
+
+    assert resumes_exactly(preset, monkeypatch, straight, stop_after=18)
+
+
+def test_an_unknown_collocation_sampling_is_named():
+    from pinn.sampling import CollocationSampler
+
+    with pytest.raises(ValueError, match="unknown collocation sampling 'sobol'"):
+        CollocationSampler(dataclasses.replace(BASE, collocation_sampling="sobol"), None, small_problem(), 64)
+
+
+def test_methods_added_later_are_recorded_only_when_set():
+    """A run of a preset with every later method off keeps the key it had before they
+    existed; one with a method on records it."""
+    assert not set(training.RECORDED_WHEN_SET) & set(training.BUDGETS["default"].settings()["preset"])
+    for method in ("soap", "fourier", "rwf", "rad"):
+        recorded = training.BUDGETS[f"default+{method}"].settings()["preset"]
+        assert all(recorded[key] == value for key, value in training.METHOD_VARIANTS[method].items())

@@ -107,6 +107,45 @@ def test_the_seed_reaches_the_training_of_fixed_probes(tmp_path, fakes, fast_fig
     assert code == 0 and "train     up to date" in text and fakes.train_seeds == [0, 1]
 
 
+def test_seed_zero_scores_carry_the_other_seeds_spread_and_the_report_shows_it(tmp_path, fakes, fast_figures,
+                                                                              capsys):
+    """scores.json of seed 0 gains the median, min and max over the seeds beside it
+    once they are scored again; a noisy run is a section of its own beside the paper's
+    noise-free figures; another seed's run never carries a spread."""
+    out = ["--out", str(tmp_path / "results")]
+    for seed in (1, 2, 0):
+        assert main(["run", "all", *TINY, *out, "--seed", str(seed)]) == 0
+    assert main(["run", "all", *TINY, *out, "--noise", "0.05"]) == 0
+    run = tmp_path / "results" / "pipe_tiny"
+    members = {seed: json.loads((run / name / "scores.json").read_text())
+               for seed, name in ((0, "heights8"), (1, "heights8_seed1"), (2, "heights8_seed2"))}
+    assert "seeds" not in members[1] and "seeds" not in members[2]
+    spread = members[0]["seeds"]
+    assert spread["seeds"] == [0, 1, 2]
+    values = sorted(members[seed]["full_field"]["u_z"] for seed in (0, 1, 2))
+    assert spread["full_field"]["u_z"] == {"median": values[1], "min": values[0], "max": values[2]}
+    assert "seeds" not in json.loads((run / "heights8_noise0.05" / "scores.json").read_text())
+    report = (run / "report.md").read_text()
+    assert "median of 3 seeds [min, max]" in report
+    assert "## `heights8`, probe noise 0.05" in report and "paper: its noise-free heights8 case" in report
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0 and "nothing to do" in text
+
+
+def test_a_seed_spread_counts_a_seed_that_never_reached_the_paper_as_later_than_any():
+    from pipeline.score import seed_spread
+
+    members = {seed: {"full_field": {"u_z": value}, "time_to_paper_s": {"u_z": reached, "eps_s": None}}
+               for seed, value, reached in ((0, 0.03, None), (1, 0.01, 120.0), (2, 0.02, 300.0))}
+    spread = seed_spread(members)
+    assert spread["full_field"]["u_z"] == {"median": 0.02, "min": 0.01, "max": 0.03}
+    assert spread["time_to_paper_s"]["u_z"] == {"seeds_reached": 2, "median_s": 300.0}
+    assert spread["time_to_paper_s"]["eps_s"] == {"seeds_reached": 0, "median_s": None}
+    members[1]["time_to_paper_s"]["u_z"] = None
+    assert spread and seed_spread(members)["time_to_paper_s"]["u_z"] == {"seeds_reached": 1, "median_s": None}
+
+
 def test_an_interrupted_run_picks_up_where_it_stopped(tmp_path, fakes, fast_figures, capsys):
     out = ["--out", str(tmp_path / "results")]
     fakes.interrupt_training = True
