@@ -158,11 +158,16 @@ RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features",
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
     "paper": Preset("paper", 1e-4),
-    # An earlier session's recipe, the base of the ablation: a data warm-up with a
-    # log-temperature misfit, then Adam from 3e-3 decaying geometrically to 3e-5 on
-    # random minibatches of 2048 cell centres. Its values were chosen on pipe.nc by
-    # full-field L2 (2e-3, 4096 points and a 3000-step warm-up were worse), i.e.
-    # against the answer; they have not been re-chosen by held-out probes since.
+    # The base of the ablation: a data warm-up with a log-temperature misfit, then Adam
+    # from 3e-3 decaying geometrically to 3e-5 on random minibatches of 2048 cell
+    # centres. First chosen on pipe.nc by full-field L2 (against the answer), then
+    # re-chosen by held-out probes (results/studies/ablation_pipe.md, "values": pipe_coarse,
+    # heights8, 9000 iterations, held-out splits 0 and 1, geometric mean of the held-out
+    # L2 of u_x, u_z, eps_s, theta_s against 0.064 / 0.080 for these values): lr 1e-3
+    # hurt on both splits (0.084 / 0.088); lr 1e-2 and 3e-2 were mixed (0.035 / 0.092 and
+    # 0.036 / 0.084: better on one split, worse on the other); 1024 or 4096 points (0.065 /
+    # 0.080, 0.064) and a 2000-step warm-up (0.068 / 0.086) changed nothing beyond the
+    # 10 % margin. So every value stays.
     "fast": Preset("fast", 3e-3, schedule="exponential", final_learning_rate=3e-5,
                    batch_size=2048, warmup=100, data_warmup=5000),
 }
@@ -185,6 +190,15 @@ PRESETS = {
 # the two is not measured yet, so it stays off here.
 PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss_balance="gradient_norm",
                                           mirror=True)
+# The budgets' recipe is ``fast+lbfgs64``: ``fast`` whose last 1000 iterations are the
+# float64 L-BFGS finish on a collocation draw renewed every 250. Chosen by the same
+# held-out validation over both splits (ablation_pipe.md, methods): lbfgs64 0.027 /
+# 0.056 (-46 %, better on each split); SOAP 0.023 / 0.077 (-41 %); SOAP + lbfgs64
+# 0.021 / 0.067 (-48 %, only 4 % beyond lbfgs64 alone, inside the margin, so SOAP is
+# not added); gradient-norm balancing + lbfgs64 0.019 / 0.041 (-61 %) is left out on
+# the full-grid evidence above (gradient-norm weights collapsed Theta on pipe.nc, in
+# that run's own held-out validation); Fourier features 0.055, weight factorisation
+# 0.051 (split 0 only, -15 % and -21 %, each short of lbfgs64), RAD 0.073 (+14 %).
 #: Each method of :class:`Preset` switched on alone over ``fast``, for the ablation
 #: (``pipeline.ablation``); registered as presets ``fast+<method>``.
 METHOD_VARIANTS = {
@@ -223,6 +237,8 @@ def variant_preset(base: str, methods: tuple[str, ...]) -> Preset:
 
 
 PRESETS.update({f"fast+{method}": variant_preset("fast", (method,)) for method in METHOD_VARIANTS})
+#: The recipe of the ``default`` budget (see the comment above ``METHOD_VARIANTS``).
+RECIPE = "fast+lbfgs64"
 
 
 @dataclass(frozen=True)
@@ -261,7 +277,7 @@ BUDGETS = {
     # What `pipeline run all` uses: ~8-15 min at the 20-35 steps/s measured here
     # (the slower decay of 24000 steps beat 16000 at equal wall time), never more than
     # 17 min of training.
-    "default": Budget("default", "fast", iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
+    "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),

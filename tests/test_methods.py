@@ -461,7 +461,8 @@ def test_an_unknown_collocation_sampling_is_named():
 def test_methods_added_later_are_recorded_only_when_set():
     """A run of a preset with every later method off keeps the key it had before they
     existed; one with a method on records it."""
-    assert not set(training.RECORDED_WHEN_SET) & set(training.BUDGETS["default"].settings()["preset"])
+    fast = dataclasses.replace(training.BUDGETS["default"], preset="fast")
+    assert not set(training.RECORDED_WHEN_SET) & set(fast.settings()["preset"])
     for method in ("soap", "fourier", "rwf", "rad"):
         recorded = training.BUDGETS[f"default+{method}"].settings()["preset"]
         assert all(recorded[key] == value for key, value in training.METHOD_VARIANTS[method].items())
