@@ -164,10 +164,13 @@ PRESETS = {
     # re-chosen by held-out probes (results/studies/ablation_pipe.md, "values": pipe_coarse,
     # heights8, 9000 iterations, held-out splits 0 and 1, geometric mean of the held-out
     # L2 of u_x, u_z, eps_s, theta_s against 0.064 / 0.080 for these values): lr 1e-3
-    # hurt on both splits (0.084 / 0.088); lr 1e-2 and 3e-2 were mixed (0.035 / 0.092 and
-    # 0.036 / 0.084: better on one split, worse on the other); 1024 or 4096 points (0.065 /
+    # hurt on both splits (0.084 / 0.088); lr 1e-2 was mixed (0.035 / 0.092: better on
+    # one split, worse on the other beyond the 10 % margin); 1024 or 4096 points (0.065 /
     # 0.080, 0.064) and a 2000-step warm-up (0.068 / 0.086) changed nothing beyond the
-    # 10 % margin. So every value stays.
+    # margin. lr 3e-2 helped over both splits (0.036 / 0.084, -23 %; +5 % on split 1),
+    # less than the L-BFGS finish below (-46 %, better on each split), and its
+    # combination with that finish was not measured before the committed runs began,
+    # so it is not in the recipe yet: the next ablation's first row.
     "fast": Preset("fast", 3e-3, schedule="exponential", final_learning_rate=3e-5,
                    batch_size=2048, warmup=100, data_warmup=5000),
 }
