@@ -177,15 +177,15 @@ def l2_figures(scores: dict, title: str, full_path: Path, heights_path: Path) ->
     _save(figure, heights_path)
 
 
-def _encoded_children(group) -> dict:
-    """The children of a group written by ``pipeline.train_stage`` (keys stored as
-    ``k0, k1, ...`` with their names in the ``__keys__`` attribute), by name."""
+def _encoded_children(group, named: bool) -> dict:
+    """The children of a group written by ``pipeline.train_stage``, by key: members named
+    by their keys (model.h5 v2, ``named``) or ``k0, k1, ...`` (v1), the keys in ``__keys__``."""
     import json
 
     names = json.loads(group.attrs.get("__keys__", "[]"))
     children = {}
     for index, (_, key) in enumerate(names):
-        slot = f"k{index}"
+        slot = io.hdf5_member_name(key) if named else f"k{index}"
         if slot in group:
             children[str(key)] = group[slot]
     return children
@@ -209,11 +209,16 @@ def read_history(model_path: Path) -> dict[str, np.ndarray]:
     try:
         with h5py.File(model_path, "r") as handle:
             if "state" in handle:
-                state = _encoded_children(handle["state"])
-                history = _encoded_children(state["history"]) if "history" in state else {}
-                log = {k: np.asarray(v[()]) for k, v in _encoded_children(history["log"]).items()
+                named = handle.attrs.get("format") != "granular-pinn model.h5 v1"
+
+                def children(group):
+                    return _encoded_children(group, named)
+
+                state = children(handle["state"])
+                history = children(state["history"]) if "history" in state else {}
+                log = {k: np.asarray(v[()]) for k, v in children(history["log"]).items()
                        if isinstance(v, h5py.Dataset)} if "log" in history else {}
-                monitor = {k: np.asarray(v[()]) for k, v in _encoded_children(history["monitor"]).items()
+                monitor = {k: np.asarray(v[()]) for k, v in children(history["monitor"]).items()
                            if isinstance(v, h5py.Dataset)} if "monitor" in history else {}
                 if "step" not in log:
                     return {}

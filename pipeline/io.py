@@ -210,6 +210,13 @@ def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
     return Path(path)
 
 
+def hdf5_member_name(key) -> str:
+    """The HDF5 group or dataset name of a key of ``model.h5`` (format v2): its text, with
+    '%' and '/' escaped (and '.' alone, which HDF5 reads as the group itself)."""
+    text = str(key).replace("%", "%25").replace("/", "%2F")
+    return "%2E" if text == "." else text
+
+
 def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
     """Atomic write of a small file (JSON, Markdown), through :func:`atomic_output`."""
     with atomic_output(path) as temporary:

@@ -48,7 +48,9 @@ RECONSTRUCTION_FILE = "reconstruction.nc"
 PROBE_VARIABLES = ("u_x", "u_z", "eps_s", "theta_s")
 #: Bumped when a change in the code makes old outputs stale.
 STAGE_VERSION = "train-1"
-CHECKPOINT_FORMAT = "granular-pinn model.h5 v1"
+CHECKPOINT_FORMAT = "granular-pinn model.h5 v2"
+#: The format before members were named by their keys; still read.
+CHECKPOINT_FORMAT_V1 = "granular-pinn model.h5 v1"
 
 
 # -- inputs -------------------------------------------------------------------------------
@@ -292,11 +294,15 @@ def is_up_to_date(scene: Scene | str, reference_path: Path, probes_path: Path | 
 
 
 # -- model.h5: a pickle-free tree of groups, datasets and JSON attributes -----------------
+# Format v2 names every group and dataset by its key (``state/model/layers.0.weight``,
+# ``state/history/log/loss_mass``), so ``h5ls -r`` or HDFView shows what is inside; a
+# key's type and the order of keys are in the group's ``__keys__`` attribute. Format v1
+# (anonymous ``k0``, ``k1``, ... members) is still read.
 def _encode(group: h5py.Group, tree: dict) -> None:
     group.attrs["__kind__"] = "dict"
     keys = []
     for key, value in tree.items():
-        name = f"k{len(keys)}"
+        name = io.hdf5_member_name(key)
         keys.append([type(key).__name__, key])
         if isinstance(value, torch.Tensor):
             array = value.detach().cpu()
@@ -340,17 +346,18 @@ def _unjson(value):
     return value
 
 
-def _decode(group: h5py.Group):
+def _decode(group: h5py.Group, named: bool = True):
+    """The tree of :func:`_encode`; ``named``: format v2 member names, else v1's ``k<i>``."""
     keys = json.loads(group.attrs["__keys__"])
     tree = {}
     for index, (key_type, key) in enumerate(keys):
-        name = f"k{index}"
+        name = io.hdf5_member_name(key) if named else f"k{index}"
         key = int(key) if key_type == "int" else key
         if name in group:
             item = group[name]
             kind = item.attrs["__kind__"]
             if isinstance(item, h5py.Group):
-                value = _decode(item)
+                value = _decode(item, named)
             elif kind == "tensor":
                 value = torch.from_numpy(np.array(item[()])).to(getattr(torch, item.attrs["dtype"]))
             elif kind == "ndarray":
@@ -386,11 +393,13 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
     path = Path(path)
     try:
         with h5py.File(path, "r") as file:
-            if file.attrs.get("format") != CHECKPOINT_FORMAT:
-                raise BadInput(f"{path}: not a granular-pinn model.h5 (format {file.attrs.get('format')!r})")
+            found = file.attrs.get("format")
+            if found not in (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_V1):
+                raise BadInput(f"{path}: not a granular-pinn model.h5 (format {found!r}; this version reads "
+                               f"{CHECKPOINT_FORMAT!r} and {CHECKPOINT_FORMAT_V1!r})")
             attrs = {key: (value.item() if isinstance(value, np.generic) else value)
                      for key, value in file.attrs.items()}
-            state = _decode(file["state"])
+            state = _decode(file["state"], named=found == CHECKPOINT_FORMAT)
     except OSError as error:
         raise BadInput(f"{path}: not a readable HDF5 file ({error})") from None
     return state, attrs

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -90,6 +92,54 @@ def test_checkpoint_round_trip_without_pickle(tmp_path):
         kinds = []
         file.visititems(lambda name, item: kinds.append(item.dtype.kind) if isinstance(item, h5py.Dataset) else None)
     assert set(kinds) <= set("fiub")
+
+
+def _as_format_v1(path: Path) -> None:
+    """Rename every member of a model.h5 to v1's anonymous k0, k1, ... (key order)."""
+    def rename(group):
+        keys = json.loads(group.attrs["__keys__"])
+        for index, (_, key) in enumerate(keys):
+            name = io.hdf5_member_name(key)
+            if name in group:
+                if isinstance(group[name], h5py.Group):
+                    rename(group[name])
+                group.move(name, f"k{index}")
+            elif name in group.attrs:
+                group.attrs[f"k{index}"] = group.attrs[name]
+                del group.attrs[name]
+
+    with h5py.File(path, "r+") as file:
+        rename(file["state"])
+        file.attrs["format"] = "granular-pinn model.h5 v1"
+
+
+def test_model_h5_members_carry_their_names_and_old_files_still_read(tmp_path):
+    """h5ls -r shows state/model/layers.0.weight and state/history/log/loss_mass; a file
+    of the anonymous v1 layout reads back to the same state and history."""
+    from pipeline.figures import read_history
+
+    state = small_state()
+    path = train_stage.write_checkpoint(state, tmp_path / "model.h5", {"stage": "test"})
+    with h5py.File(path, "r") as file:
+        names = []
+        file.visit(names.append)
+    assert {"state/model/layers.0.weight", "state/history/log/loss_mass", "state/optimizer/state/0/exp_avg"} \
+        <= set(names)
+    history = read_history(path)
+    old = tmp_path / "old.h5"
+    old.write_bytes(path.read_bytes())
+    _as_format_v1(old)
+    with h5py.File(old, "r") as file:
+        assert "state/k0" in file and "state/model" not in file
+    loaded, _ = train_stage.read_checkpoint(old)
+    assert all(torch.equal(loaded["model"][key], value) for key, value in state["model"].items())
+    assert loaded["history"] == state["history"]
+    old_history = read_history(old)
+    assert set(old_history) == set(history) and all(np.array_equal(old_history[k], history[k]) for k in history)
+    with h5py.File(old, "r+") as file:
+        file.attrs["format"] = "granular-pinn model.h5 v9"
+    with pytest.raises(BadInput, match="format 'granular-pinn model.h5 v9'; this version reads"):
+        train_stage.read_checkpoint(old)
 
 
 def test_unreadable_checkpoint_is_bad_input(tmp_path):
