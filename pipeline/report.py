@@ -140,9 +140,11 @@ def score_tables(probes: str, scores: dict, noise: bool = False) -> list[str]:
         lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} |{spread} "
                      f"{_number(paper_full.get(name)) if name in paper_full else ''} |")
     if seeds:
-        lines += ["", f"Seeds {', '.join(str(seed) for seed in seeds['seeds'])}: the same probes"
-                  + (" (the noise is drawn from each seed)" if noise else "")
-                  + ", the network's initial weights and the collocation draws from the seed."]
+        drawn = (["the probe points"] if probes == "random640" else []) + (["the noise"] if noise else []) + [
+            "the network's initial weights", "the collocation draws"]
+        lines += ["", f"Seeds {', '.join(str(seed) for seed in seeds['seeds'])}: each seed draws "
+                  + ", ".join(drawn[:-1]) + f" and {drawn[-1]}"
+                  + ("" if probes == "random640" else "; the probe points are the same for every seed") + "."]
     paper_heights = PAPER_HEIGHTS.get(probes, {})
     heights = list(scores["heights"])
     lines += ["", "At the analysis heights (never supervised; paper's range over the four heights):", "",
