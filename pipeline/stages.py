@@ -570,7 +570,7 @@ def headline(case: Case) -> list[str]:
         return [f"report: {case.report_path}"]
     full = json.loads(case.scores_path.read_text())["full_field"]
     paper = PAPER_FULL_FIELD.get(case.probes, {})
-    lines = [f"full-field L2 relative error, {case.name}/{case.probes}:", f"  {'':<8} {'this run':>9} {'paper':>8}"]
+    lines = [f"full-field L2 relative error, {case.name}/{case.run_dir.name}:", f"  {'':<8} {'this run':>9} {'paper':>8}"]
     for name in ("u_z", "eps_s", "theta_s"):
         ours = "n/a" if full.get(name) is None else f"{full[name]:.2e}"
         theirs = f"{paper[name]:.1e}" if name in paper else "n/a"
