@@ -388,6 +388,17 @@ def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = F
     return Path(path)
 
 
+#: What only a run that goes on needs: the L-BFGS finish's memory (50 float64 pairs of
+#: the weights' size, 12 MB of a 13 MB model.h5) and its collocation draw.
+RESUME_ONLY = ("polish_optimizer", "polish_index")
+
+
+def finished_state(state: dict) -> dict:
+    """The state a finished run keeps: everything but :data:`RESUME_ONLY` (a finished
+    run never resumes; a longer budget has other settings and starts again)."""
+    return {key: value for key, value in state.items() if key not in RESUME_ONLY}
+
+
 def read_checkpoint(path: Path) -> tuple[dict, dict]:
     """(state, file attributes) from a model.h5; arrays and JSON only, nothing unpickled."""
     path = Path(path)
@@ -416,7 +427,9 @@ def load_model(path: Path, scene: Scene) -> GranularPINN:
                                    fourier_features=int(preset.get("fourier_features", 0)),
                                    fourier_sigma=float(preset.get("fourier_sigma", 1.0)),
                                    weight_factorisation=bool(preset.get("weight_factorisation", False)))
-    model.load_state_dict(state["model"])
+    # in the weights' own precision (float64 after a float64 L-BFGS finish), not rounded
+    dtype = next(iter(state["model"].values())).dtype
+    model.to(dtype).load_state_dict(state["model"])
     return model
 
 
@@ -483,6 +496,8 @@ def run_train(
 
     def checkpoint(training_state: dict) -> None:
         complete = training_state["step"] >= budget.iterations
+        if complete:
+            training_state = finished_state(training_state)
         write_checkpoint(training_state, model_path, settings, complete=complete)
 
     def monitor(network: GranularPINN) -> dict[str, float]:

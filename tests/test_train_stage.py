@@ -290,3 +290,17 @@ def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
 
     sideways = dataclasses.replace(scene, effects=dataclasses.replace(scene.effects, gravity=(1.0, 0.0)))
     assert mirror_asymmetry(sideways, reference)[0] == float("inf")
+
+
+def test_a_finished_model_h5_keeps_no_lbfgs_memory_and_loads_in_its_own_precision(tmp_path):
+    """A float64 finish leaves float64 weights; load_model gives them back unrounded, and
+    the finished file drops the L-BFGS memory only a resumed run would need."""
+    network = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(1)).double()
+    state = {"model": {key: value + 1e-12 for key, value in network.state_dict().items()},
+             "polish_optimizer": {"state": {}, "param_groups": []}, "polish_index": torch.arange(4)}
+    finished = train_stage.finished_state(state)
+    assert not set(train_stage.RESUME_ONLY) & set(finished) and finished["model"] is state["model"]
+    path = train_stage.write_checkpoint(finished, tmp_path / "model.h5", {"preset": {}}, complete=True)
+    model = train_stage.load_model(path, SCENE)
+    assert all(torch.equal(value, state["model"][key]) and value.dtype == torch.float64
+               for key, value in model.state_dict().items() if key in state["model"])
