@@ -72,18 +72,6 @@ def row_case(scene, out: Path, label: str, probes: str) -> stages.Case:
     return case
 
 
-def reuse_full_probe_model(source: stages.Case, target: stages.Case) -> None:
-    """Copy the seed-0 row's probes and full-probe model into a new seed's row, once:
-    ``--seed`` changes only the held-out split, so that model is the same (the stages'
-    own up-to-date checks accept the copy, or retrain if anything differs)."""
-    files = [source.probes_path, source.model_path, source.reconstruction_path, source.run_log_path]
-    if target.model_path.exists() or not all(path.is_file() for path in files):
-        return
-    target.run_dir.mkdir(parents=True, exist_ok=True)
-    for path in files:
-        io.write_bytes_atomic(path.read_bytes(), target.run_dir / path.name)
-
-
 def final_losses(model_path: Path) -> tuple[float, float]:
     """Unweighted physics sum and data loss, averaged over the last logged steps."""
     from pinn.training import PHYSICS_TERMS
@@ -99,8 +87,6 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
     case = row_case(scene, out, label + (f"_seed{seed}" if seed else ""), probes)
-    if seed:
-        reuse_full_probe_model(row_case(scene, out, label, probes), case)
     stages.stage_sample(case, seed=seed)
     stages.stage_train(case, budget=budget, progress=True)
     stages.stage_score(case)

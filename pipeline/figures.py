@@ -209,7 +209,7 @@ def read_history(model_path: Path) -> dict[str, np.ndarray]:
     try:
         with h5py.File(model_path, "r") as handle:
             if "state" in handle:
-                named = handle.attrs.get("format") != "granular-pinn model.h5 v1"
+                named = handle.attrs.get("format") != io.MODEL_H5_FORMAT_V1
 
                 def children(group):
                     return _encoded_children(group, named)

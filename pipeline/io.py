@@ -210,6 +210,11 @@ def write_atomic(dataset: xr.Dataset, path: str | Path) -> Path:
     return Path(path)
 
 
+#: model.h5's first format (anonymous ``k0``, ``k1``, ... members), still read
+#: (:mod:`pipeline.train_stage`, and the figures' history reader).
+MODEL_H5_FORMAT_V1 = "granular-pinn model.h5 v1"
+
+
 def hdf5_member_name(key) -> str:
     """The HDF5 group or dataset name of a key of ``model.h5`` (format v2): its text, with
     '%' and '/' escaped (and '.' alone, which HDF5 reads as the group itself)."""

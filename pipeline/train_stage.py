@@ -50,7 +50,7 @@ PROBE_VARIABLES = ("u_x", "u_z", "eps_s", "theta_s")
 STAGE_VERSION = "train-1"
 CHECKPOINT_FORMAT = "granular-pinn model.h5 v2"
 #: The format before members were named by their keys; still read.
-CHECKPOINT_FORMAT_V1 = "granular-pinn model.h5 v1"
+CHECKPOINT_FORMAT_V1 = io.MODEL_H5_FORMAT_V1
 
 
 # -- inputs -------------------------------------------------------------------------------
