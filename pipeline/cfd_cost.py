@@ -9,7 +9,12 @@ theta_s against the finest second-order field, which is averaged conservatively 
 mean of the 2^k x 2^k fine cells a coarse cell covers) onto the coarser grid. Per
 scheme, the observed order of convergence of the centreline eps_s at z = 0.75 m from
 the three finest grids, p = log2(|f_4h - f_2h| / |f_2h - f_h|), and the Richardson
-estimate f_h + (f_h - f_2h) / (2^p - 1) on the 80 x 560 grid.
+estimate f_h + (f_h - f_2h) / (2^p - 1) on the 80 x 560 grid. The same reading of whole
+fields: per scheme and field, the order in L2, p = log2(d_4h / d_2h) with d_4h the L2
+relative difference of the 4h field from the 2h one averaged onto it (and d_2h likewise
+from h), and the finest field's own discretisation error that it implies,
+d_2h / (2^p - 1): how far that field lies from the grid-converged one, the floor a
+reconstruction that solves the continuous equations cannot be scored below.
 
 Every rung is an ordinary CFD stage (:func:`pipeline.cfd_stage.run_cfd`): it is
 skipped when its file is up to date, resumes from its checkpoint after an
@@ -165,8 +170,27 @@ def tabulate(rungs: list[Rung]) -> tuple[list[dict], dict]:
             below_80 = dict(series).get(40)
             if entry["order"] is not None and on_80 is not None and below_80 is not None:
                 entry["richardson_80x560"] = on_80 + (on_80 - below_80) / (2 ** entry["order"] - 1)
+        entry.update(l2_convergence({key[0]: data for key, data in fields.items() if key[2] == scheme}))
         convergence[scheme] = entry
     return rows, convergence
+
+
+def l2_convergence(fields_by_nx: dict) -> dict:
+    """From the three finest of ``{nx: dataset}`` (each refining the one before by 2),
+    per compared field the L2 order p = log2(d_4h / d_2h) and the finest field's
+    estimated discretisation error d_2h / (2^p - 1) (module docstring); empty when
+    fewer than three grids exist, None where the differences do not shrink."""
+    if len(fields_by_nx) < 3:
+        return {}
+    coarse, medium, fine = (fields_by_nx[nx] for nx in sorted(fields_by_nx)[-3:])
+    order, error = {}, {}
+    for name in COMPARED:
+        d_coarse = l2_relative_error(coarse[name].values, coarsened(medium[name].values, 2))
+        d_fine = l2_relative_error(medium[name].values, coarsened(fine[name].values, 2))
+        p = math.log2(d_coarse / d_fine) if d_coarse > d_fine > 0.0 else None
+        order[name] = p
+        error[name] = None if p is None else d_fine / (2.0 ** p - 1.0)
+    return {"l2_grids": sorted(fields_by_nx)[-3:], "l2_order": order, "l2_error_finest": error}
 
 
 COLUMNS = ("nx", "nz", "convection", "wall_s", "steps", "sweeps", "l2_u_z", "l2_eps_s", "l2_theta_s",
@@ -199,6 +223,22 @@ def write_outputs(rows: list[dict], convergence: dict, out: Path, stem: str) -> 
         estimate = "n/a" if entry["richardson_80x560"] is None else f"{entry['richardson_80x560']:.4f}"
         markdown.append(f"| {scheme} | {', '.join(map(str, entry['grids']))} | "
                         f"{', '.join(f'{v:.4f}' for v in entry['values'])} | {order} | {estimate} |")
+    with_l2 = {scheme: entry for scheme, entry in convergence.items() if entry.get("l2_order")}
+    if with_l2:
+        markdown += ["", "Order in L2 from the three finest grids of each scheme, and the finest field's own "
+                         "discretisation error that it implies, d_2h / (2^p - 1) (its distance from the "
+                         "grid-converged field):", "",
+                     "| convection | grids (nx) | " + " | ".join(f"order {n}" for n in COMPARED) + " | "
+                     + " | ".join(f"error {n}" for n in COMPARED) + " |",
+                     "|---|---|" + "---|" * (2 * len(COMPARED))]
+
+        def number(value, form):
+            return "n/a" if value is None else format(value, form)
+
+        for scheme, entry in with_l2.items():
+            markdown.append(f"| {scheme} | {', '.join(map(str, entry['l2_grids']))} | "
+                            + " | ".join(number(entry["l2_order"][n], ".2f") for n in COMPARED) + " | "
+                            + " | ".join(number(entry["l2_error_finest"][n], ".2e") for n in COMPARED) + " |")
     markdown += ["", f"![error against wall time]({stem}.png)", ""]
     io.write_bytes_atomic("\n".join(markdown).encode(), out / f"{stem}.md")
     _pareto_plot(rows, out / f"{stem}.png", against)

@@ -24,6 +24,33 @@ def test_observed_order_and_richardson_by_hand():
     assert cfd_cost.observed_order(0.40, 0.44, 0.43) is None   # not monotone: no order
 
 
+def test_l2_order_and_the_finest_fields_error_on_a_manufactured_ladder():
+    """f_h = F + c h^p G on three grids, F and G linear (so their averages onto every
+    coarser grid are exact and their norms hardly depend on the grid): the study reads
+    back p and the finest field's true distance from F."""
+    import xarray as xr
+
+    z, x = np.meshgrid((np.arange(32) + 0.5) / 32, (np.arange(16) + 0.5) / 16, indexing="ij")
+    # linear in x and z: the cell averages are the centre values on every grid
+    exact = {name: 1.0 + 0.5 * x + (0.1 + k) * z for k, name in enumerate(cfd_cost.COMPARED)}
+    shape = {name: 1.0 + 0.2 * x - (0.1 + k) * z for k, name in enumerate(cfd_cost.COMPARED)}
+    orders = {"u_z": 2.0, "eps_s": 1.0, "theta_s": 1.5}
+    c = 1e-4
+    ladder = {}
+    for nx, factor in ((4, 4), (8, 2), (16, 1)):
+        ladder[nx] = xr.Dataset({
+            name: (("z", "x"), cfd_cost.coarsened(exact[name] + c * (16 / nx) ** orders[name] * shape[name],
+                                                  factor))
+            for name in cfd_cost.COMPARED})
+    result = cfd_cost.l2_convergence(ladder)
+    assert result["l2_grids"] == [4, 8, 16]
+    for name, p in orders.items():
+        assert result["l2_order"][name] == pytest.approx(p, rel=1e-2)
+        true_error = np.linalg.norm(ladder[16][name].values - exact[name]) / np.linalg.norm(exact[name])
+        assert result["l2_error_finest"][name] == pytest.approx(true_error, rel=1e-2)
+    assert cfd_cost.l2_convergence({8: ladder[8], 16: ladder[16]}) == {}
+
+
 def test_grids_must_refine_by_two():
     assert cfd_cost.parse_grids("40x280,20x140") == ((20, 140), (40, 280))
     with pytest.raises(BadInput, match="refine the one before by 2"):
