@@ -448,11 +448,15 @@ def run_train(
     probes: str = "heights8",
     stop_after: int | None = None,
     threads: int | None = None,
+    held_out: tuple[np.ndarray, dict[str, np.ndarray]] | None = None,
 ) -> Path:
     """Train and write ``out_dir/model.h5`` and ``out_dir/reconstruction.nc``; returns
     the reconstruction's path. ``probes`` names the probe set (and is the strategy used
     when ``probes_path`` is None or missing); ``stop_after`` interrupts after that many
-    steps, leaving a resumable checkpoint; ``threads``: see :func:`pick_threads`."""
+    steps, leaving a resumable checkpoint; ``threads``: see :func:`pick_threads`;
+    ``held_out``: (points (n, 2), {quantity: measured}) of probes kept out of training,
+    whose L2 relative error the monitor records beside the full-field one
+    (``held_out_<quantity>``; it only reads the network, so training is unchanged)."""
     scene = load_scene(scene) if isinstance(scene, str) else scene
     threads = pick_threads(threads)
     torch.set_num_threads(threads)
@@ -500,8 +504,19 @@ def run_train(
             training_state = finished_state(training_state)
         write_checkpoint(training_state, model_path, settings, complete=complete)
 
+    if held_out is not None:
+        from pipeline.validation import relative_rms
+
+        held_points = torch.as_tensor(held_out[0], dtype=torch.float64, device=torch_device)
+
     def monitor(network: GranularPINN) -> dict[str, float]:
-        return full_field_errors(network, problem.collocation, shape, truth, scene)
+        numbers = full_field_errors(network, problem.collocation, shape, truth, scene)
+        if held_out is not None:
+            predicted = predict(network, held_points)
+            for name, measured in held_out[1].items():
+                error = relative_rms(predicted[name], measured)
+                numbers[f"held_out_{name}"] = float("nan") if error is None else error
+        return numbers
 
     result = train(model, problem, budget, seed=seed, state=state, checkpoint=checkpoint,
                    monitor=monitor, progress=progress, stop_after=stop_after)

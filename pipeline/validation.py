@@ -6,7 +6,10 @@ paper's 640-point cases 80 points, the size of one height) is held out; a second
 is trained on the remaining probes with the same scene, budget and seed; its
 prediction at the held-out points is compared with their measured values (noisy
 ones, if the probes are noisy: that is what a user would have). The figure per
-quantity is the L2 relative error of SPEC section 5 over the held-out points.
+quantity is the L2 relative error of SPEC section 5 over the held-out points. The
+validation training also records that figure at every monitor point
+(``held_out_history``), so a budget length or a finishing stage can be judged by the
+held-out curve, not only by its end.
 
 Probes sit on cell centres of the reference grid (SPEC section 3), so the validation
 model's reconstruction on that grid holds its prediction at each held-out point
@@ -56,13 +59,22 @@ def held_out_errors(reconstruction, probes, held_out: np.ndarray) -> dict[str, f
     px, pz = probes["x"].values[held_out], probes["z"].values[held_out]
     columns = np.abs(x[None, :] - px[:, None]).argmin(axis=1)
     rows = np.abs(z[None, :] - pz[:, None]).argmin(axis=1)
-    errors = {}
-    for name in QUANTITIES:
-        predicted = reconstruction[name].values[rows, columns]
-        measured = probes[name].values[held_out]
-        scale = float(np.sqrt(np.mean(measured ** 2)))
-        errors[name] = None if scale == 0.0 else float(np.sqrt(np.mean((predicted - measured) ** 2)) / scale)
-    return errors
+    return {name: relative_rms(reconstruction[name].values[rows, columns], probes[name].values[held_out])
+            for name in QUANTITIES}
+
+
+def relative_rms(predicted: np.ndarray, measured: np.ndarray) -> float | None:
+    """RMS(predicted - measured) / RMS(measured): SPEC section 5's L2 relative error over
+    a set of points; None where every measured value is 0."""
+    scale = float(np.sqrt(np.mean(measured ** 2)))
+    return None if scale == 0.0 else float(np.sqrt(np.mean((predicted - measured) ** 2)) / scale)
+
+
+def held_out_points(probes, held_out: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The held-out probes as (points (n, 2) of x, z; {quantity: measured values})."""
+    points = np.stack([probes["x"].values[held_out], probes["z"].values[held_out]], axis=1)
+    return points.astype(np.float64), {name: probes[name].values[held_out].astype(np.float64)
+                                       for name in QUANTITIES}
 
 
 def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Path, *, budget: str,
@@ -91,9 +103,10 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
         io.write_atomic(fit_probes, fit_path)
     reconstruction_path = train_stage.run_train(
         scene, reference_path, fit_path, directory, budget=budget, device=device, resume=True,
-        progress=progress, seed=seed, probes=probes)
+        progress=progress, seed=seed, probes=probes, held_out=held_out_points(all_probes, held_out))
     reconstruction = io.open_dataset(reconstruction_path)
     model_history = _final_losses(directory / train_stage.MODEL_FILE)
+    curve = held_out_history(directory / train_stage.MODEL_FILE)
     result = {
         "version": VALIDATION_VERSION,
         "probes": probes,
@@ -104,6 +117,7 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
         "iterations": int(reconstruction.attrs.get("iterations", 0)),
         "wall_s": float(reconstruction.attrs.get("wall_s", float("nan"))),
         "final_training_losses": model_history,
+        **({"held_out_history": curve} if curve else {}),
         "note": "no reference field enters this file: errors are against the held-out probe values",
     }
     return result
@@ -115,6 +129,24 @@ def _final_losses(model_path: Path) -> dict[str, float]:
     history = read_history(model_path)
     return {name: float(values[-1]) for name, values in history.items()
             if name.startswith("loss") and len(values)}
+
+
+def held_out_history(model_path: Path) -> dict[str, list[float]]:
+    """The held-out L2 at every monitor point of the validation training (step, wall_s
+    and one list per quantity), or {} for a model trained before this was recorded."""
+    from pipeline.train_stage import read_checkpoint
+
+    state, _ = read_checkpoint(model_path)
+    monitor = state["history"]["monitor"]
+    if not all(f"held_out_{name}" in monitor for name in QUANTITIES):
+        return {}
+    curve = {"step": [int(v) for v in monitor["step"]], "wall_s": [float(v) for v in monitor["wall_s"]]}
+    for name in QUANTITIES:
+        values = monitor[f"held_out_{name}"]
+        if len(values) != len(curve["step"]):   # resumed from a model that lacked the record
+            return {}
+        curve[name] = [None if not np.isfinite(v) else float(v) for v in values]
+    return curve
 
 
 def write(result: dict, path: Path, key: str) -> Path:

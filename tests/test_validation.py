@@ -69,6 +69,10 @@ def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, ca
     assert set(result["held_out_l2"]) == set(validation.QUANTITIES)
     assert all(np.isfinite(v) and v > 0 for v in result["held_out_l2"].values())
     assert result["iterations"] == 10
+    curve = result["held_out_history"]   # monitored at the start and the end only
+    assert curve["step"] == [0, 10] and len(curve["wall_s"]) == 2
+    for name in validation.QUANTITIES:
+        assert curve[name][-1] == pytest.approx(result["held_out_l2"][name], rel=1e-5)
     report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
     assert f"Held-out probe validation (`validation.json`): a second PINN trained on {count - round(count / 8)}" in report
     assert "| `u_z` | `eps_s` | `theta_s` |" in report  # the time-to-paper row (never, in 10 steps)
@@ -109,3 +113,37 @@ def test_validation_never_reads_the_reference_fields(tmp_path, monkeypatch):
                                      root, budget="test", device="cpu", seed=0, probes="heights8", progress=False)
         results.append(result["held_out_l2"])
     assert results[0] == results[1]
+
+
+def test_recording_the_held_out_curve_leaves_the_training_bit_identical(tmp_path, monkeypatch):
+    """The held-out points only feed the monitor: the trained weights with and without
+    them are the same to the bit."""
+    from _synthetic_fields import synthetic_reference
+    from pinn import training
+    from pipeline import train_stage
+    from pipeline.sample import sample_probes
+
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=6, checkpoint_every=10, monitor_seconds=0.0, log_every=3))
+    reference = synthetic_reference()
+    io.write_atomic(reference, tmp_path / "reference.nc")
+    probes = sample_probes(reference, "heights8", seed=0)
+    io.write_atomic(probes, tmp_path / "probes.nc")
+    held = np.arange(0, probes.sizes[io.PROBE], 7)
+    weights = []
+    for name, held_out in (("without", None), ("with", validation.held_out_points(probes, held))):
+        out = tmp_path / name
+        train_stage.run_train("pipe_tiny", tmp_path / "reference.nc", tmp_path / "probes.nc", out, budget="test",
+                              progress=False, held_out=held_out)
+        state, _ = train_stage.read_checkpoint(out / train_stage.MODEL_FILE)
+        weights.append(state["model"])
+        monitored = state["history"]["monitor"]
+        assert ("held_out_u_z" in monitored) == (held_out is not None)
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch_equal(weights[0][key], weights[1][key]) for key in weights[0])
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))
