@@ -12,12 +12,14 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
+
 from pipeline import io
 from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 5
+REPORT_VERSION = 6
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -183,7 +185,28 @@ def validation_lines(probes: str, scores: dict, validation: dict | None) -> list
                   f"probes, scored at the {split['held_out']} held out (no reference field enters it):", "",
                   "| " + " | ".join(f"`{name}`" for name in held) + " |", "|" + "---|" * len(held),
                   "| " + " | ".join(_number(value) for value in held.values()) + " |", ""]
+        lines += held_out_curve_lines(validation.get("held_out_history"))
     return lines
+
+
+def held_out_curve_lines(curve: dict | None) -> list[str]:
+    """Where along the validation training the held-out error was lowest (geometric
+    mean over the quantities), against where the training ended: a user's sign that the
+    budget ran past its best point, read without the reference."""
+    if not curve or not curve.get("step"):
+        return []
+    names = [name for name in curve if name not in ("step", "wall_s")]
+    table = np.array([[np.nan if v is None else v for v in curve[name]] for name in names], dtype=float)
+    usable = np.all(np.isfinite(table) & (table > 0.0), axis=0)
+    if not usable.any():
+        return []
+    mean = np.full(table.shape[1], np.nan)
+    mean[usable] = np.exp(np.log(table[:, usable]).mean(axis=0))
+    best = int(np.nanargmin(mean))
+    return [f"Held-out error along the validation training (geometric mean of "
+            f"{', '.join(f'`{n}`' for n in names)}, {len(curve['step'])} monitor points): "
+            f"{mean[-1]:.3g} at the end (step {curve['step'][-1]}, {_seconds(curve['wall_s'][-1])}), lowest "
+            f"{mean[best]:.3g} at step {curve['step'][best]} ({_seconds(curve['wall_s'][best])}).", ""]
 
 
 def render_report(case, members: list) -> str:

@@ -147,3 +147,14 @@ def torch_equal(a, b) -> bool:
     import torch
 
     return bool(torch.equal(a, b))
+
+
+def test_the_report_names_where_the_held_out_error_was_lowest():
+    from pipeline.report import held_out_curve_lines
+
+    # geometric means 0.4, 0.1, 0.2: lowest at the second monitor point, not the end
+    curve = {"step": [0, 1000, 2000], "wall_s": [0.0, 30.0, 60.0],
+             "u_x": [0.8, 0.1, 0.4], "u_z": [0.2, 0.1, 0.1], "eps_s": [0.4, 0.1, 0.2], "theta_s": [0.4, 0.1, 0.2]}
+    (line, blank) = held_out_curve_lines(curve)
+    assert "0.2 at the end (step 2000" in line and "lowest 0.1 at step 1000" in line and blank == ""
+    assert held_out_curve_lines(None) == [] and held_out_curve_lines({"step": []}) == []
