@@ -3,9 +3,11 @@
 ::
 
     python -m pipeline.ablation --scene pipe_coarse --out /tmp/abl [--iterations N]
-        [--methods logtheta,gradnorm,mirror,lbfgs64] [--combine logtheta+mirror] [--table-dir results/studies]
+        [--methods logtheta,gradnorm,mirror,lbfgs64] [--combine logtheta+mirror] [--base lbfgs64]
+        [--table-dir results/studies]
 
-Every row is the ``fast`` preset with the named methods switched on
+Every row is the ``fast`` preset with the named methods switched on (and the
+``--base`` methods in every row, the first row being ``fast`` with only those)
 (:data:`pinn.training.METHOD_VARIANTS`), trained for the same number of iterations
 (the ``default`` budget's, unless ``--iterations``), the same seed and probe set,
 through the ordinary stages: sample, train, score and the held-out probe validation
@@ -102,6 +104,14 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     return row
 
 
+def variant_list(base: str, methods: str, combine: list[str]) -> list[tuple[str, ...]]:
+    """The rows' method tuples: ``base`` ("a+b") alone first (the baseline), then base
+    plus each of ``methods`` ("m1,m2"), then base plus each ``combine`` ("m1+m2")."""
+    base_methods = tuple(m for m in base.split("+") if m)
+    return ([base_methods] + [base_methods + (m,) for m in methods.split(",") if m]
+            + [base_methods + tuple(c.split("+")) for c in combine])
+
+
 def verdicts(rows: list[dict]) -> None:
     """"helps" / "hurts" / "no clear change" against the first row (the baseline), by the
     held-out geometric mean alone."""
@@ -183,6 +193,8 @@ GROUPS = {
     "values": "The `fast` recipe's own values, one changed at a time (learning rate with its 100:1 decay, "
               "minibatch, data warm-up), over `fast` as it was before this choice.",
     "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now.",
+    "full": "On the paper's 80 x 560 grid (scene `pipe`): the `default` budget's recipe `fast+lbfgs64` "
+            "and it with one more method or value, 24000 iterations.",
 }
 
 
@@ -274,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=BUDGETS["default"].iterations)
     parser.add_argument("--methods", default=",".join(METHOD_VARIANTS),
                         help="comma-separated methods, each a row alone")
+    parser.add_argument("--base", default="",
+                        help="methods every row has, joined by + (e.g. lbfgs64: the rows are the current "
+                             "recipe and the recipe plus each method); default: none, the plain fast preset")
     parser.add_argument("--combine", action="append", default=[],
                         help="a row with several methods on, e.g. logtheta+mirror (repeatable)")
     parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
@@ -299,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         # an existing reference is used as it is: the rows compare with each other, and a
         # solver change since it was made must not re-run the CFD in the middle of a study
         stages.stage_reference(base, resume=False, progress=True)
-    variants = [()] + [(m,) for m in args.methods.split(",") if m] + [tuple(c.split("+")) for c in args.combine]
+    variants = variant_list(args.base, args.methods, args.combine)
     for variant in variants:
         unknown = [m for m in variant if m not in METHOD_VARIANTS and m not in SETTING_VARIANTS]
         if unknown:
@@ -309,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m pipeline.ablation " + " ".join(
         [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}",
          f"--iterations {args.iterations}", f"--methods {args.methods}"]
+        + ([f"--base {args.base}"] if args.base else [])
         + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else []))
     rows = []
     for variant in variants:

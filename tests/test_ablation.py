@@ -52,3 +52,10 @@ def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):
     assert lines["fast+a"].endswith("| 0.05 | 0.2 | 0.1 | helps (-50 %) |")
     # better full field, same held-out error on its one split: no change, whatever the mean over both says
     assert lines["fast+b"].endswith("| 0.1 | not run | 0.1 | no clear change (+0 %) |")
+
+
+def test_rows_are_the_base_then_the_base_with_each_method():
+    from pipeline.ablation import variant_list
+
+    assert variant_list("", "soap,rad", ["soap+lbfgs64"]) == [(), ("soap",), ("rad",), ("soap", "lbfgs64")]
+    assert variant_list("lbfgs64", "lr3e-2,soap", []) == [("lbfgs64",), ("lbfgs64", "lr3e-2"), ("lbfgs64", "soap")]
