@@ -42,7 +42,7 @@ import torch
 from cfd.errors import SolverFailure
 from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
-from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
+from pinn.residuals import EQUATIONS, autograd_residuals, jet_residuals, residual_scales
 from pinn.sampling import CollocationSampler
 from pinn.weighting import GradientNormBalance
 
@@ -260,17 +260,22 @@ class Budget:
     log_every: int = 25
     compile: bool = False
     max_wall_s: float | None = None
+    residuals: str = "jets"
 
     def settings(self) -> dict:
         """Everything that determines the result, for provenance and up-to-date checks.
         The preset's fields of :data:`RECORDED_WHEN_SET` appear only when they differ from
-        their defaults, so that the runs made before those methods existed keep their keys."""
+        their defaults, so that the runs made before those methods existed keep their keys;
+        likewise the budget's ``residuals`` engine when it is the jets."""
         preset = asdict(PRESETS[self.preset])
         defaults = {f.name: f.default for f in dataclasses.fields(Preset)}
         for name in RECORDED_WHEN_SET:
             if preset[name] == defaults[name]:
                 del preset[name]
-        return {"budget": asdict(self), "preset": preset}
+        budget = asdict(self)
+        if budget["residuals"] == "jets":
+            del budget["residuals"]
+        return {"budget": budget, "preset": preset}
 
 
 BUDGETS = {
@@ -284,7 +289,34 @@ BUDGETS = {
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
+    # Twice the default's steps, for the cost study: what more training buys.
+    "long": Budget("long", RECIPE, iterations=48000, checkpoint_every=1000, monitor_seconds=60.0,
+                   compile=True, max_wall_s=2400.0),
 }
+
+#: The ways a budget can evaluate the physics residuals (``pipeline study cost``):
+#: nested reverse-mode autograd (the reference implementation, eager), forward Taylor
+#: jets eagerly, and the jets through torch.compile (what the budgets above use).
+ENGINES = {
+    "autograd": {"residuals": "autograd", "compile": False},
+    "jets": {"residuals": "jets", "compile": False},
+    "jets-compiled": {"residuals": "jets", "compile": True},
+}
+RESIDUAL_FUNCTIONS = {"jets": jet_residuals, "autograd": autograd_residuals}
+
+
+def engine_budget(name: str, engine: str) -> str:
+    """The name of budget ``name`` run with ``engine`` (:data:`ENGINES`): the budget
+    itself when it already is that engine, else ``<name>@<engine>``, registered in
+    :data:`BUDGETS` on first use."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r} (one of {', '.join(ENGINES)})")
+    base = BUDGETS[name]
+    if all(getattr(base, key) == value for key, value in ENGINES[engine].items()):
+        return name
+    variant = f"{name}@{engine}"
+    BUDGETS.setdefault(variant, dataclasses.replace(base, name=variant, **ENGINES[engine]))
+    return variant
 # `pipeline run train --budget default+<method>`: the default budget with one method on
 BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], name=f"default+{method}",
                                                          preset=f"fast+{method}")
@@ -451,13 +483,14 @@ def total_loss(model: GranularPINN, problem: TrainingProblem, points: torch.Tens
     return weighted_total(loss_terms(model, problem, points, residuals_of), w_data)
 
 
-def compiled_loss_terms(model: GranularPINN, problem: TrainingProblem, enabled: bool = True):
+def compiled_loss_terms(model: GranularPINN, problem: TrainingProblem, enabled: bool = True,
+                        residuals_of=jet_residuals):
     """``points -> loss_terms(model, problem, points)``, through ``torch.compile`` when
     ``enabled``. The weight w_data stays outside, so its change every step does not
     recompile. If compilation fails (no C++ compiler, an unsupported platform), the
     function says so on stderr once and runs eagerly."""
     def eager(points):
-        return loss_terms(model, problem, points)
+        return loss_terms(model, problem, points, residuals_of)
 
     if not enabled:
         return eager
@@ -592,11 +625,11 @@ class Polish:
     """
 
     def __init__(self, model: GranularPINN, problem: TrainingProblem, preset: Preset, start: int,
-                 compute_terms, compile_enabled: bool):
+                 compute_terms, compile_enabled: bool, residuals_of=jet_residuals):
         self.model, self.preset, self.start = model, preset, start
         self.dtype = getattr(torch, preset.polish_dtype) if preset.polish_dtype else None
         self.problem, self.compute_terms = problem, compute_terms
-        self.compile_enabled = compile_enabled
+        self.compile_enabled, self.residuals_of = compile_enabled, residuals_of
         self.optimizer, self.index = None, None
 
     def promote(self) -> None:
@@ -605,7 +638,7 @@ class Polish:
             return
         self.model.to(self.dtype)
         self.problem = self.problem.to(self.dtype)
-        self.compute_terms = compiled_loss_terms(self.model, self.problem, self.compile_enabled)
+        self.compute_terms = compiled_loss_terms(self.model, self.problem, self.compile_enabled, self.residuals_of)
 
     def prepare(self, step: int, generator: torch.Generator, size: int) -> None:
         """Draw the collocation points (and start a fresh L-BFGS) when the polish begins and,
@@ -696,9 +729,10 @@ def train(
     n_collocation = problem.collocation.shape[0]
     batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
 
-    compute_terms = compiled_loss_terms(model, problem, budget.compile)
+    residuals_of = RESIDUAL_FUNCTIONS[budget.residuals]
+    compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)
     polish_start = total - min(preset.polish_iterations, total)
-    polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile)
+    polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile, residuals_of)
     weighting = make_weighting(preset, model, problem, total)
     sampler = CollocationSampler(preset, model, problem, batch)
     step, lr_factor, wall_offset = 0, 1.0, 0.0

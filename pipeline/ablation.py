@@ -66,12 +66,7 @@ def register_budget(methods: tuple[str, ...], iterations: int) -> str:
 
 def row_case(scene, out: Path, label: str, probes: str) -> stages.Case:
     """The case of one row, under ``out/runs/<label>``, with the shared reference linked in."""
-    case = stages.Case(scene, out / "runs" / label, probes)
-    shared = out / "reference" / f"{scene.name}.nc"
-    case.reference_path.parent.mkdir(parents=True, exist_ok=True)
-    if not case.reference_path.exists():
-        case.reference_path.symlink_to(shared.resolve())
-    return case
+    return stages.linked_case(scene, out / "runs" / label, probes, out / "reference" / f"{scene.name}.nc")
 
 
 def final_losses(model_path: Path) -> tuple[float, float]:

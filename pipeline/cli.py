@@ -135,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--grids", help="with --cfd: NXxNZ,... each refining the one before by 2 "
                                        "(default: 20x140,40x280,80x560,160x1120)")
     study.add_argument("--schemes", help="with --cfd: convection schemes (default: upwind,van_leer)")
+    study.add_argument("--budgets", help="cost (PINN): budgets, e.g. quick,default (default: quick,default,long)")
+    study.add_argument("--engines", help="cost (PINN): residual engines, e.g. jets-compiled "
+                                         "(default: autograd,jets,jets-compiled)")
     study.add_argument("--tabulate-only", action="store_true",
                        help="with --cfd: tabulate the rungs already run, run none")
     reference(study)

@@ -225,6 +225,8 @@ def read_history(model_path: Path) -> dict[str, np.ndarray]:
                 flat = {"iteration": log.pop("step"), **log}
                 if "wall_s" in monitor:
                     flat["monitor_wall_s"] = monitor.pop("wall_s")
+                    if "step" in monitor:
+                        flat["monitor_step"] = monitor.pop("step")
                     flat.update({k: v for k, v in monitor.items() if k.startswith("l2_")})
                 return flat
             group = handle.get("history")

@@ -114,6 +114,17 @@ class Case:
                     variant_name(seed, noise))
 
 
+def linked_case(scene: Scene, results: Path, probes: str, reference: Path) -> Case:
+    """A case in its own results tree ``results`` whose scene reference is the existing
+    file ``reference``, linked in (not copied, not recomputed): the ablation's rows and the
+    cost study's runs, which must not touch the main results tree."""
+    case = Case(scene, Path(results), probes)
+    case.reference_path.parent.mkdir(parents=True, exist_ok=True)
+    if not case.reference_path.exists():
+        case.reference_path.symlink_to(Path(reference).resolve())
+    return case
+
+
 def variant_name(seed: int, noise: float) -> str:
     """The run-directory suffix of a seed and a noise level (none for 0 and 0)."""
     return (f"_noise{noise:g}" if noise else "") + (f"_seed{seed}" if seed else "")

@@ -14,16 +14,17 @@
   date is skipped, an interrupted one resumes from its checkpoint, and every output is
   written atomically: a worker killed mid-task leaves no half file, and dask (or a
   rerun) repeats only what is missing.
-- ``cost``: what the accuracy costs: for every strategy of the case that has been
-  trained (heights8 is run first if it has not), the training wall time, the
-  iterations, the time per iteration and the CFD reference's wall time where the file
-  records one, with the full-field L2 against training wall time from ``model.h5``.
+- ``cost``: what the accuracy costs in training time: the budgets quick, default and
+  long, each with nested autograd, eager jets and compiled jets for the residuals, on
+  the case's heights8 probes (:func:`cost`). The CFD's counterpart is ``--cfd``
+  (:mod:`pipeline.cfd_cost`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -83,17 +84,28 @@ def cluster_client(args: argparse.Namespace):
 def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
     or on a dask scheduler."""
-    client, cluster = cluster_client(args)
     stages.stage_reference(case, resume=True, progress=False)  # once, before any worker reads it
+    _run_tasks(args, run_one, cases, label=lambda item: f"{item[0]}{stages.variant_name(item[1], item[2])}",
+               unpack=True)
+
+
+def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False) -> None:
+    """``function(args, item)`` (``function(args, *item)`` with ``unpack``) for every
+    item: here in turn, or as one dask task each on a LocalCluster (``--workers``) or a
+    scheduler (``--scheduler``)."""
+    def call(item):
+        return (args, *item) if unpack else (args, item)
+
+    client, cluster = cluster_client(args)
     if client is None:
-        for probes, seed, noise in cases:
-            stages.say(f"study     ---          {probes}{stages.variant_name(seed, noise)}")
-            run_one(args, probes, seed, noise)
+        for item in items:
+            stages.say(f"study     ---          {label(item)}")
+            function(*call(item))
         return
     try:
-        stages.say(f"study     dask         {len(cases)} cases on {client.scheduler.address}; "
+        stages.say(f"study     dask         {len(items)} cases on {client.scheduler.address}; "
                    f"dashboard {client.dashboard_link}")
-        futures = [client.submit(run_one, args, probes, seed, noise, pure=False) for probes, seed, noise in cases]
+        futures = [client.submit(function, *call(item), pure=False) for item in items]
         for future in _dask().as_completed(futures):
             stages.say(f"study     done         {future.result()}")
     finally:
@@ -214,50 +226,134 @@ def _sparsity_plot(summary: dict, noises: list[float], path: Path, title: str) -
     figures._save(figure, path)
 
 
+#: The cost study's budgets and residual engines (``--budgets``, ``--engines``).
+COST_BUDGETS = ("quick", "default", "long")
+COST_ENGINES = ("autograd", "jets", "jets-compiled")
+COST_PROBES = "heights8"
+
+
+def cost_case(case: stages.Case, budget: str) -> stages.Case:
+    """Where the cost study's run of ``budget`` lives: the case's own heights8 run for the
+    budget ``run all`` trains (``default``), else ``<results>/studies/cost_runs/<budget>/``
+    with the case's reference linked in, so the main results are never retrained."""
+    if budget == "default":
+        return case.with_probes(COST_PROBES)
+    root = case.results / "studies" / "cost_runs" / budget
+    if case.external_reference is not None:
+        return stages.Case(case.scene, root, COST_PROBES, case.external_reference, case.name_map)
+    return stages.linked_case(case.scene, root, COST_PROBES, case.reference_path)
+
+
+def run_cost_one(args: argparse.Namespace, budget: str) -> str:
+    """One budget-engine run's stages (in a dask worker or here); returns the budget."""
+    case = cost_case(stages.case_from_args(args), budget)
+    stages.run_case(case, budget=budget, device=args.device, progress=False, report=False)
+    return budget
+
+
+def _cost_grid(args: argparse.Namespace) -> list[tuple[str, str, str]]:
+    """(budget, engine, the budget that runs it) for every pair asked for."""
+    from pinn.training import BUDGETS, ENGINES, engine_budget
+
+    budgets = [b for b in (args.budgets or ",".join(COST_BUDGETS)).split(",") if b]
+    engines = [e for e in (args.engines or ",".join(COST_ENGINES)).split(",") if e]
+    for name in budgets:
+        if name not in BUDGETS or "@" in name:
+            raise BadInput(f"--budgets: unknown budget {name!r} (known: {', '.join(b for b in BUDGETS if '@' not in b)})")
+    for engine in engines:
+        if engine not in ENGINES:
+            raise BadInput(f"--engines: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
+    return [(name, engine, engine_budget(name, engine)) for name in budgets for engine in engines]
+
+
 def cost(args: argparse.Namespace) -> int:
+    """``pipeline study cost``: what the PINN's accuracy costs in training time. Every
+    budget of ``--budgets`` (quick, default, long) with every residual engine of
+    ``--engines`` (nested autograd, eager jets, compiled jets) is trained on the case's
+    heights8 probes, seed 0 (each an ordinary run of the stages: skipped when up to date,
+    resumed after an interruption), here or on dask workers (:func:`run_cases`' rules);
+    then, from each run's model.h5, the full-field L2 of u_z, eps_s, theta_s at every
+    monitor point against the training wall time: ``cost_<case>.csv`` (every point),
+    ``.md`` (the end of each run) and ``.png`` (log-log, one curve per run)."""
     case = stages.case_from_args(args)
-    if not stages.scored_strategies(case):
-        run_strategies(args, case, ["heights8"])
-    strategies = stages.scored_strategies(case)
-    reference = io.open_dataset(case.reference_path).attrs
-    cfd_wall = reference.get("wall_time_s", reference.get("wall_s"))
+    grid = _cost_grid(args)
+    stages.stage_reference(case, resume=True, progress=False)
+    runs = [budget for _, _, budget in grid]
+    _run_tasks(args, run_cost_one, runs, label=lambda budget: budget)
     out = _studies_dir(case)
     stem = f"cost_{case.name}"
-    markdown = [f"# Cost study: `{case.name}`", "",
-                f"CFD reference: {'not recorded in the file' if cfd_wall is None else f'{float(cfd_wall):.0f} s'}"
-                f" (`{case.reference_path}`).", "",
-                "| strategy | training wall time (s) | iterations | s per iteration | full-field L2 u_z | eps_s | theta_s |",
-                "|---|---|---|---|---|---|---|"]
-    rows = ["strategy,wall_s,iterations,s_per_iteration,l2_u_z,l2_eps_s,l2_theta_s"]
-    from pipeline import figures
-
-    plt = figures.plt
-    figure, axes = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
-    for probes in strategies:
-        member = case.with_probes(probes)
-        scores = json.loads(member.scores_path.read_text())
-        wall, iterations = scores.get("wall_s"), scores.get("iterations")
-        per = wall / iterations if wall and iterations else None
-        full = scores["full_field"]
-        markdown.append(f"| `{probes}` | {_format(wall)} | {iterations} | {_format(per)} | "
-                        f"{_format(full['u_z'])} | {_format(full['eps_s'])} | {_format(full['theta_s'])} |")
-        rows.append(f"{probes},{wall},{iterations},{per},{full['u_z']},{full['eps_s']},{full['theta_s']}")
-        history = figures.read_history(member.model_path)
-        for ax, name in zip(axes, ("u_z", "eps_s", "theta_s")):
-            if f"l2_{name}" in history and "monitor_wall_s" in history:
-                ax.plot(history["monitor_wall_s"], history[f"l2_{name}"], marker=".", label=probes)
-    for ax, name in zip(axes, ("u_z", "eps_s", "theta_s")):
-        ax.set_yscale("log")
-        ax.set_xlabel("training wall time (s)")
-        ax.set_title(f"full-field $L_2$ of {figures.LABELS[name]}")
-        if ax.lines:
-            ax.legend(fontsize=7)
-    figures._save(figure, out / f"{stem}.png")
-    io.write_bytes_atomic(("\n".join(rows) + "\n").encode(), out / f"{stem}.csv")
-    io.write_bytes_atomic(("\n".join(markdown) + f"\n\n![L2 against wall time]({stem}.png)\n").encode(),
-                          out / f"{stem}.md")
+    write_cost_outputs(case, grid, out, stem)
     stages.say(f"study     wrote        {out / stem}.md, .csv, .png")
     return 0
+
+
+def cost_points(model_path: Path) -> dict[str, np.ndarray]:
+    """step, wall_s and the full-field L2 of u_z, eps_s, theta_s at every monitor point."""
+    from pipeline.figures import read_history
+
+    history = read_history(model_path)
+    points = {"step": history.get("monitor_step"), "wall_s": history.get("monitor_wall_s"),
+              **{name: history.get(f"l2_{name}") for name in COST_QUANTITIES}}
+    if any(values is None for values in points.values()):
+        raise BadInput(f"{model_path}: no full-field L2 record in its history (a model.h5 from before it "
+                       f"was kept); retrain it")
+    return {key: np.asarray(values, dtype=float) for key, values in points.items()}
+
+
+COST_QUANTITIES = ("u_z", "eps_s", "theta_s")
+
+
+def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
+    from pinn.training import BUDGETS
+    from pipeline import figures
+    from pipeline.score import PAPER_FULL_FIELD
+
+    rows = ["budget,engine,step,wall_s," + ",".join(f"l2_{name}" for name in COST_QUANTITIES) + ",final"]
+    paper = PAPER_FULL_FIELD.get(COST_PROBES, {})
+    markdown = [f"# What the PINN's accuracy costs: `{stem}`", "",
+                f"Scene `{case.name}`, `{COST_PROBES}` probes, seed 0, on this project's machine "
+                f"({os.cpu_count()} cores, no GPU); each budget with each way of evaluating the residuals "
+                "(`autograd`: nested reverse-mode autograd; `jets`: forward Taylor jets, eager; "
+                "`jets-compiled`: the jets through torch.compile, what the budgets use). Full-field L2 "
+                "relative error (SPEC section 5) at the end of each run; the CSV has every monitor point. "
+                "Made by `pipeline study cost`.", "",
+                "| budget | engine | iterations | training wall (s) | ms per iteration | L2 u_z | L2 eps_s | L2 theta_s |",
+                "|---|---|---|---|---|---|---|---|"]
+    plt = figures.plt
+    figure, axes = plt.subplots(1, 3, figsize=(14, 4.0), constrained_layout=True)
+    colours = {"autograd": "tab:red", "jets": "tab:blue", "jets-compiled": "tab:green"}
+    styles = {"quick": ":", "default": "-", "long": "--"}
+    for name, engine, budget in grid:
+        member = cost_case(case, budget)
+        points = cost_points(member.model_path)
+        last = len(points["step"]) - 1
+        for index in range(len(points["step"])):
+            rows.append(f"{name},{engine},{int(points['step'][index])},{points['wall_s'][index]:.3f},"
+                        + ",".join(f"{points[q][index]:.6e}" for q in COST_QUANTITIES) + f",{int(index == last)}")
+        steps, wall = int(points["step"][last]), float(points["wall_s"][last])
+        planned = BUDGETS[budget].iterations
+        per = 1e3 * wall / steps if steps else float("nan")
+        markdown.append(f"| `{name}` | `{engine}` | {steps} of {planned} | {wall:.0f} | {per:.1f} | "
+                        + " | ".join(f"{points[q][last]:.2e}" for q in COST_QUANTITIES) + " |")
+        keep = points["wall_s"] > 0.0
+        for ax, quantity in zip(axes, COST_QUANTITIES):
+            ax.plot(points["wall_s"][keep], points[quantity][keep], color=colours.get(engine),
+                    ls=styles.get(name, "-"), marker=".", ms=3, lw=1.2, label=f"{name}, {engine}")
+            ax.plot(points["wall_s"][last], points[quantity][last], color=colours.get(engine), marker="o")
+    for ax, quantity in zip(axes, COST_QUANTITIES):
+        if quantity in paper:
+            ax.axhline(paper[quantity], color="grey", lw=0.8, ls="-.", label="paper")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("training wall time (s)")
+        ax.set_title(f"full-field $L_2$ of {figures.LABELS[quantity]}", fontsize=9)
+        ax.grid(which="both", alpha=0.3)
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    figure.suptitle(f"What the PINN's accuracy costs: {case.name}, {COST_PROBES}", fontsize=10)
+    figures._save(figure, out / f"{stem}.png")
+    io.write_bytes_atomic(("\n".join(rows) + "\n").encode(), out / f"{stem}.csv")
+    markdown += ["", f"![L2 against training wall time]({stem}.png)", ""]
+    io.write_bytes_atomic("\n".join(markdown).encode(), out / f"{stem}.md")
 
 
 def main(args: argparse.Namespace) -> int:

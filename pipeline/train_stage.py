@@ -39,7 +39,8 @@ import xarray as xr
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
-from pinn.training import BUDGETS, PRESETS, Budget, TrainingProblem, build_model, predict, train
+from pinn.training import (BUDGETS, ENGINES, PRESETS, Budget, TrainingProblem, build_model, engine_budget,
+                            predict, train)
 from pipeline import io
 from pipeline.score import l2_relative_error
 
@@ -57,8 +58,16 @@ CHECKPOINT_FORMAT_V1 = io.MODEL_H5_FORMAT_V1
 def resolve_budget(budget: str | Budget) -> Budget:
     if isinstance(budget, Budget):
         return budget
+    if budget not in BUDGETS and "@" in budget:
+        # <budget>@<engine>: a budget with another residual engine (pinn.training.ENGINES)
+        name, engine = budget.split("@", 1)
+        if name in BUDGETS and engine in ENGINES:
+            return BUDGETS[engine_budget(name, engine)]
+        raise BadInput(f"--budget {budget}: expected <budget>@<engine> with a budget of "
+                       f"{', '.join(BUDGETS)} and an engine of {', '.join(ENGINES)}")
     if budget not in BUDGETS:
-        raise BadInput(f"--budget: unknown budget {budget!r} (known: {', '.join(BUDGETS)})")
+        raise BadInput(f"--budget: unknown budget {budget!r} (known: {', '.join(BUDGETS)}, each also "
+                       f"as <budget>@<engine> with an engine of {', '.join(ENGINES)})")
     return BUDGETS[budget]
 
 

@@ -269,10 +269,45 @@ def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_
     assert fakes.train_calls == 5 and fakes.cfd_calls == 1
     report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
     assert "## `heights2`" in report and "## `random640`" in report
+
+
+def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, capsys):
+    """The real training stage, a few full-batch physics steps (the paper preset: no data
+    warm-up, so the residual engine is used from the first step): nested autograd and the
+    jets are one loss differentiated two ways, so the two runs reach the same accuracy;
+    the runs live outside the main results, and a second call trains nothing."""
+    from pinn import training
+
+    fakes = FakeStages()
+    monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
+    monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "paper", iterations=6, checkpoint_every=10, monitor_seconds=0.0, log_every=2))
+    results = tmp_path / "results"
+    args = ["study", "cost", *TINY, "--out", str(results), "--budgets", "test", "--engines", "autograd,jets"]
+    assert main(args) == 0
+    studies = results / "studies"
+    lines = (studies / "cost_pipe_tiny.csv").read_text().splitlines()
+    assert lines[0] == "budget,engine,step,wall_s,l2_u_z,l2_eps_s,l2_theta_s,final"
+    rows = [dict(zip(lines[0].split(","), line.split(","))) for line in lines[1:]]
+    final = {row["engine"]: row for row in rows if row["final"] == "1"}
+    assert set(final) == {"autograd", "jets"} and all(row["step"] == "6" for row in final.values())
+    assert sum(row["engine"] == "jets" for row in rows) >= 3   # every monitor point, not only the end
+    for quantity in ("u_z", "eps_s", "theta_s"):
+        assert float(final["autograd"][f"l2_{quantity}"]) == pytest.approx(float(final["jets"][f"l2_{quantity}"]),
+                                                                          rel=1e-3)
+    markdown = (studies / "cost_pipe_tiny.md").read_text()
+    assert "| `test` | `autograd` | 6 of 6 |" in markdown and "| `test` | `jets` | 6 of 6 |" in markdown
+    assert (studies / "cost_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
+    assert (studies / "cost_runs" / "test@autograd" / "pipe_tiny" / "heights8" / "model.h5").is_file()
+    assert not (results / "pipe_tiny" / "heights8" / "model.h5").exists()   # the main run is not trained
     capsys.readouterr()
-    assert main(["study", "cost", *TINY, *out]) == 0
-    assert "| `heights8` |" in (studies / "cost_pipe_tiny.md").read_text()
-    assert fakes.train_calls == 5
+    assert main(args) == 0
+    assert "train     running" not in capsys.readouterr().out
+    assert main([*args[:-1], "autograd,fortran"]) == 2
+    assert "--engines: unknown engine 'fortran'" in capsys.readouterr().err
+    assert main(["run", "all", *TINY, "--out", str(results), "--budget", "default@fortran"]) == 2
+    assert "expected <budget>@<engine>" in capsys.readouterr().err
 
 
 def test_study_scheduler_without_dask_is_a_clear_error(tmp_path, fakes, capsys):
