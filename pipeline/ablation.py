@@ -193,13 +193,16 @@ GROUPS = {
 }
 
 
-def split_tables(directory: Path, scene: str) -> dict[str, dict[int, dict]]:
-    """label -> held-out split -> table, from ``ablation_<scene>[_<label>][_seed<N>].csv``."""
+def split_tables(directory: Path, scene: str, others: tuple[str, ...] = ()) -> dict[str, dict[int, dict]]:
+    """label -> held-out split -> table, from ``ablation_<scene>[_<label>][_seed<N>].csv``;
+    the tables of the scenes ``others`` whose names extend this one (``pipe_coarse``
+    beside ``pipe``) are theirs, not a label of this scene's."""
     pattern = re.compile(re.escape(f"ablation_{scene}") + r"(?:_(?P<label>(?!seed)[a-z]+))?(?:_seed(?P<seed>[0-9]+))?")
+    theirs = [f"ablation_{other}" for other in others if other != scene and other.startswith(scene)]
     groups: dict[str, dict[int, dict]] = {}
     for path in sorted(directory.glob(f"ablation_{scene}*.csv")):
         match = pattern.fullmatch(path.stem)
-        if match:
+        if match and not any(path.stem == stem or path.stem.startswith(stem + "_") for stem in theirs):
             groups.setdefault(match["label"] or "", {})[int(match["seed"] or 0)] = read_table(path)
     return groups
 
@@ -243,16 +246,19 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
     return lines
 
 
-def summarise(directory: Path, scene: str, out: Path) -> Path:
-    """``out`` (``ablation_pipe.md``, SPEC section 7): every group of split tables
-    (:func:`split_tables`), each row over the splits that measured it, judged by the
-    geometric mean of its held-out geometric means against the group's first row over
-    the same splits."""
-    groups = split_tables(directory, scene)
-    if not groups:
-        raise SystemExit(f"{directory / f'ablation_{scene}.csv'}: not found; run the ablation first")
+def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path:
+    """``out`` (``ablation_pipe.md``, SPEC section 7): for each of ``scenes`` in turn, every
+    group of its split tables (:func:`split_tables`), each row over the splits that
+    measured it, judged by the geometric mean of its held-out geometric means against the
+    group's first row over the same splits."""
+    scenes = (scenes,) if isinstance(scenes, str) else tuple(scenes)
+    by_scene = {scene: split_tables(directory, scene, scenes) for scene in scenes}
+    missing = [scene for scene, groups in by_scene.items() if not groups]
+    if missing:
+        raise SystemExit(f"{directory / f'ablation_{missing[0]}.csv'}: not found; run the ablation first")
     lines = [
-        f"# Ablation of the PINN recipe and methods, scene `{scene}`", "",
+        f"# Ablation of the PINN recipe and methods, scene{'s' if len(scenes) > 1 else ''} "
+        + ", ".join(f"`{scene}`" for scene in scenes), "",
         "Rows measured by `python -m pipeline.ablation` (one table per held-out split, `--seed`), "
         "summarised by `python -m pipeline.ablation --summarise`. Each row is the group's first row with "
         "the named methods or values changed, the same iterations and seed. `heldout split N` is the "
@@ -262,10 +268,13 @@ def summarise(directory: Path, scene: str, out: Path) -> Path:
         f"{100 * VERDICT_MARGIN:.0f} % margin; \"mixed\": one split better and another worse, each beyond "
         "the margin (the change is then not read as either). The full-field L2 (`l2_*`, the full-probe model) is the "
         "test-set score: shown, never used to choose.", ""]
-    for label in sorted(groups, key=lambda name: (name not in GROUPS, list(GROUPS).index(name)
-                                                  if name in GROUPS else 0, name)):
-        stem = f"ablation_{scene}" + (f"_{label}" if label else "")
-        lines += [f"## {GROUPS.get(label, f'Group `{label}`.')}", ""] + group_lines(groups[label], stem) + [""]
+    for scene, groups in by_scene.items():
+        for label in sorted(groups, key=lambda name: (name not in GROUPS, list(GROUPS).index(name)
+                                                      if name in GROUPS else 0, name)):
+            stem = f"ablation_{scene}" + (f"_{label}" if label else "")
+            title = GROUPS.get(label, f"Group `{label}`.")
+            heading = title if len(scenes) == 1 else f"`{scene}`: {title}"
+            lines += [f"## {heading}", ""] + group_lines(groups[label], stem) + [""]
     out.write_text("\n".join(lines).rstrip() + "\n")
     return out
 
@@ -290,12 +299,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--label", default="",
                         help="a group name for the tables: ablation_<scene>_<label>[_seed<N>]")
     parser.add_argument("--summarise", action="store_true",
-                        help="only write <table-dir>/ablation_pipe.md from the split tables of --scene")
+                        help="only write <table-dir>/ablation_pipe.md from the split tables of --scene "
+                             "(several, comma-separated: one part each)")
     args = parser.parse_args(argv)
     if not re.fullmatch(r"(?!seed)[a-z]*", args.label):
         parser.error(f"--label {args.label}: lower-case letters only, not starting with 'seed'")
     if args.summarise:
-        print(f"ablation: wrote {summarise(args.table_dir, args.scene, args.table_dir / 'ablation_pipe.md')}")
+        scenes = tuple(args.scene.split(","))
+        print(f"ablation: wrote {summarise(args.table_dir, scenes, args.table_dir / 'ablation_pipe.md')}")
         return 0
     if args.out is None:
         parser.error("--out is required")

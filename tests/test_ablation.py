@@ -59,3 +59,17 @@ def test_rows_are_the_base_then_the_base_with_each_method():
 
     assert variant_list("", "soap,rad", ["soap+lbfgs64"]) == [(), ("soap",), ("rad",), ("soap", "lbfgs64")]
     assert variant_list("lbfgs64", "lr3e-2,soap", []) == [("lbfgs64",), ("lbfgs64", "lr3e-2"), ("lbfgs64", "soap")]
+
+
+def test_the_summary_keeps_each_scene_its_own_tables(tmp_path):
+    """Scene `toy` and scene `toy_big` (whose name extends it): the big one's table is not
+    a label of toy's, and each scene gets its own part."""
+    for scene, held in (("toy", 0.1), ("toy_big", 0.2)):
+        rows = [row("fast", held, 0.05), row("fast+a", held / 2, 0.05)]
+        ablation.verdicts(rows)
+        ablation.write_tables(rows, tmp_path, scene, "python -m pipeline.ablation", 10, "heights8", 0)
+    assert set(ablation.split_tables(tmp_path, "toy")) == {"", "big"}   # read alone, ambiguous
+    assert set(ablation.split_tables(tmp_path, "toy", ("toy", "toy_big"))) == {""}
+    text = ablation.summarise(tmp_path, ("toy", "toy_big"), tmp_path / "ablation_pipe.md").read_text()
+    assert text.index("## `toy`: The methods") < text.index("## `toy_big`: The methods")
+    assert text.count("helps (-50 %)") == 2
