@@ -227,6 +227,8 @@ SETTING_VARIANTS = {
     "batch1024": {"batch_size": 1024},
     "batch4096": {"batch_size": 4096},
     "warmup2000": {"data_warmup": 2000},
+    # the L-BFGS finish three times as long (with lbfgs64; the Adam phase is shorter by as much)
+    "lbfgs3000": {"polish_iterations": 3000},
 }
 
 
