@@ -80,14 +80,15 @@ def final_losses(model_path: Path) -> tuple[float, float]:
     return float(physics[-FINAL_LOSS_WINDOW:].mean()), float(data[-FINAL_LOSS_WINDOW:].mean())
 
 
-def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes: str, seed: int) -> dict:
+def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes: str, seed: int,
+            split: str = "points") -> dict:
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
     case = row_case(scene, out, label + (f"_seed{seed}" if seed else ""), probes)
     stages.stage_sample(case, seed=seed)
     stages.stage_train(case, budget=budget, progress=True)
     stages.stage_score(case)
-    stages.stage_validate(case, budget=budget, seed=seed, progress=True)
+    stages.stage_validate(case, budget=budget, seed=seed, progress=True, split=split)
     scores = json.loads(case.scores_path.read_text())
     held = json.loads(case.validation_path.read_text())["held_out_l2"]
     physics, data = final_losses(case.model_path)
@@ -293,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", default="",
                         help="methods every row has, joined by + (e.g. lbfgs64: the rows are the current "
                              "recipe and the recipe plus each method); default: none, the plain fast preset")
+    parser.add_argument("--split", choices=("points", "height"), default="points",
+                        help="the held-out split that judges the rows (pipeline.validation); a split "
+                             "other than the default wants its own --out and --label")
     parser.add_argument("--combine", action="append", default=[],
                         help="a row with several methods on, e.g. logtheta+mirror (repeatable)")
     parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
@@ -330,12 +334,12 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m pipeline.ablation " + " ".join(
         [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}",
          f"--iterations {args.iterations}", f"--methods {args.methods}"]
-        + ([f"--base {args.base}"] if args.base else [])
+        + ([f"--base {args.base}"] if args.base else []) + ([f"--split {args.split}"] if args.split != "points" else [])
         + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else []))
     rows = []
     for variant in variants:
         started = time.perf_counter()
-        rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed))
+        rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed, args.split))
         print(f"ablation: {rows[-1]['method']} done in {time.perf_counter() - started:.0f} s: "
               f"held-out geomean {rows[-1]['heldout_geomean']:.3g}", flush=True)
         verdicts(rows)

@@ -72,8 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     probes(train)
     training(train)
     train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    train.add_argument("--validate", action="store_true",
-                       help="also train on 7/8 of the probes and score the held-out eighth -> validation.json")
+    train.add_argument("--validate", nargs="?", const="points", default=None, choices=("points", "height"),
+                       help="also train on the probes less a held-out set and score it -> validation.json: "
+                            "points (default) a seeded eighth of the probes, height every probe of one "
+                            "interior height")
 
     score = stages.add_parser("score", help="L2 errors -> scores.json")
     common(score)
@@ -92,8 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     training(run_all)
     run_all.add_argument("--seed", type=int, default=0)
     run_all.add_argument("--noise", type=float, default=0.0)
-    run_all.add_argument("--validate", action="store_true",
-                         help="add the held-out probe validation (validation.json; a second training)")
+    run_all.add_argument("--validate", nargs="?", const="points", default=None, choices=("points", "height"),
+                         help="add the held-out probe validation (validation.json; a second training): "
+                              "points (default) or height, as for run train")
 
     check = commands.add_parser("check", help="validate an external field file")
     check.add_argument("file", type=Path)

@@ -181,8 +181,10 @@ def validation_lines(probes: str, scores: dict, validation: dict | None) -> list
         lines.append("")
     if validation is not None:
         split, held = validation["split"], validation["held_out_l2"]
+        where = (f" (every probe at z = {split['height_m']:.5g} m)" if split.get("kind") == "height"
+                 else " (a seeded eighth of the points)")
         lines += [f"Held-out probe validation (`validation.json`): a second PINN trained on {split['fit']} "
-                  f"probes, scored at the {split['held_out']} held out (no reference field enters it):", "",
+                  f"probes, scored at the {split['held_out']} held out{where} (no reference field enters it):", "",
                   "| " + " | ".join(f"`{name}`" for name in held) + " |", "|" + "---|" * len(held),
                   "| " + " | ".join(_number(value) for value in held.values()) + " |", ""]
         lines += held_out_curve_lines(validation.get("held_out_history"))

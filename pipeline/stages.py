@@ -325,7 +325,7 @@ def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume
 
 
 def stage_validate(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
-                   progress: bool = True) -> bool:
+                   progress: bool = True, split: str = "points") -> bool:
     """``validation.json``: held-out probe errors of a PINN trained on the other probes
     (:mod:`pipeline.validation`; no reference field enters it)."""
     from pipeline import validation
@@ -338,12 +338,15 @@ def stage_validate(case: Case, budget: str = "default", device: str = "cpu", see
     key = io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
                              scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
                              probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
-                             settings=resolve_budget(budget).settings())
+                             settings=resolve_budget(budget).settings(),
+                             **({"split": split} if split != "points" else {}))
     if _recorded_key(case.validation_path) == key:
         say(f"validate  up to date   {case.validation_path}")
         return False
-    say(f"validate  running      budget {budget!r}, 1/8 of the probes held out -> {case.run_dir / 'validation'}")
+    held = "1/8 of the probes" if split == "points" else "one probe height"
+    say(f"validate  running      budget {budget!r}, {held} held out -> {case.run_dir / 'validation'}")
     result = validation.validate(case.scene, case.reference_path, case.probes_path, case.run_dir, budget=budget,
+                                 split=split,
                                  device=device, seed=seed, probes=case.probes, progress=progress)
     validation.write(result, case.validation_path, key)
     held = result["held_out_l2"]
@@ -541,9 +544,12 @@ def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None)
 
 
 def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: int = 0,
-             noise: float = 0.0, progress: bool = True, report: bool = True, validate: bool = False) -> int:
+             noise: float = 0.0, progress: bool = True, report: bool = True,
+             validate: bool | str | None = False) -> int:
     """Every stage of one case that is not up to date; the count of stages that ran.
-    ``validate`` adds the held-out probe validation after the score."""
+    ``validate`` (True or a split of :data:`pipeline.validation.SPLITS`) adds the
+    held-out probe validation after the score."""
+    split = validate if isinstance(validate, str) else "points"
     ran = 0
     timed = [
         ("cfd", lambda: stage_reference(case, resume=True, progress=progress), {}),
@@ -556,7 +562,8 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
     ]
     if validate:
         timed.append(("validate", lambda: stage_validate(case, budget=budget, device=device, seed=seed,
-                                                         progress=progress), {"budget": budget}))
+                                                         progress=progress, split=split),
+                      {"budget": budget, "split": split}))
     for stage, action, extra in timed:
         started = time.perf_counter()
         if action():
@@ -686,9 +693,9 @@ def main(args: argparse.Namespace) -> int:
             stage_reference(case)
         stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args),
                     seed=int(getattr(args, "seed", 0) or 0))
-        if getattr(args, "validate", False):
+        if getattr(args, "validate", None):
             stage_validate(case, budget=args.budget, device=args.device, seed=int(getattr(args, "seed", 0) or 0),
-                           progress=_progress(args))
+                           progress=_progress(args), split=args.validate)
         return 0
     if args.stage == "score":
         stage_score(case)
@@ -702,7 +709,7 @@ def main(args: argparse.Namespace) -> int:
         # another seed or noise level is another run: results/<case>/<probes>_noise0.05_seed1/
         case = case.with_variant(args.seed, args.noise)
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
-                       progress=_progress(args), validate=getattr(args, "validate", False))
+                       progress=_progress(args), validate=getattr(args, "validate", None))
         elapsed = time.perf_counter() - started
         if ran == 0:
             say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "

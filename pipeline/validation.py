@@ -2,7 +2,9 @@
 from what a user has (the probes), with no reference field.
 
 A fixed, seeded eighth of the probe points (:data:`HELD_OUT_FRACTION`; for the
-paper's 640-point cases 80 points, the size of one height) is held out; a second PINN
+paper's 640-point cases 80 points, the size of one height) is held out, or with
+``--validate height`` every probe of one interior supervised height
+(:func:`holdout_height`); a second PINN
 is trained on the remaining probes with the same scene, budget and seed; its
 prediction at the held-out points is compared with their measured values (noisy
 ones, if the probes are noisy: that is what a user would have). The figure per
@@ -38,6 +40,9 @@ HELD_OUT_FRACTION = 1.0 / 8.0
 SPLIT_SEED_OFFSET = 7919
 QUANTITIES = ("u_x", "u_z", "eps_s", "theta_s")
 VALIDATION_VERSION = 1
+#: How the probes are split (``--validate [points|height]``): a seeded eighth of the
+#: points, or every probe of one supervised height.
+SPLITS = ("points", "height")
 
 
 def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +55,21 @@ def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     held_out = np.sort(rng.choice(count, size=held, replace=False))
     fit = np.setdiff1d(np.arange(count), held_out)
     return fit, held_out
+
+
+def holdout_height(z: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """(fit, held-out, height): every probe at one supervised height held out, the
+    height drawn (seeded) among the interior ones: the lowest and the highest are kept,
+    so that the held-out row lies between supervised heights, where the full field
+    needs the reconstruction to fill in (the points split holds out points on rows the
+    model was fitted on, and cannot see what happens between them)."""
+    heights = np.unique(z)
+    if heights.size < 3:
+        raise ValueError(f"{heights.size} probe height(s): the height split needs three or more "
+                         f"(use --validate points)")
+    rng = np.random.default_rng(seed + SPLIT_SEED_OFFSET)
+    height = float(heights[1:-1][rng.integers(heights.size - 2)])
+    return np.flatnonzero(z != height), np.flatnonzero(z == height), height
 
 
 def held_out_errors(reconstruction, probes, held_out: np.ndarray) -> dict[str, float | None]:
@@ -78,20 +98,35 @@ def held_out_points(probes, held_out: np.ndarray) -> tuple[np.ndarray, dict[str,
 
 
 def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Path, *, budget: str,
-             device: str, seed: int, probes: str, progress: bool = True) -> dict:
+             device: str, seed: int, probes: str, progress: bool = True, split: str = "points") -> dict:
     """Train the validation model (resuming / skipping as the training stage does) and
-    write ``run_dir/validation.json``; returns its content."""
+    write ``run_dir/validation.json``; returns its content. ``split``: :data:`SPLITS`."""
     from pipeline import train_stage
 
     all_probes = io.open_dataset(probes_path)
     count = all_probes.sizes[io.PROBE]
-    try:
-        fit, held_out = holdout_indices(count, seed)
-    except ValueError as error:
-        raise BadInput(f"{probes_path}: {error} (--validate needs at least 2 probes)") from None
+    height = None
+    if split == "height":
+        strategy = str(all_probes.attrs.get("strategy", probes))
+        if not strategy.startswith("heights"):
+            raise BadInput(f"{probes_path}: --validate height holds out one supervised height; the "
+                           f"{strategy} probes have none (use --validate points)")
+        try:
+            fit, held_out, height = holdout_height(all_probes["z"].values, seed)
+        except ValueError as error:
+            raise BadInput(f"{probes_path}: {error}") from None
+    elif split == "points":
+        try:
+            fit, held_out = holdout_indices(count, seed)
+        except ValueError as error:
+            raise BadInput(f"{probes_path}: {error} (--validate needs at least 2 probes)") from None
+    else:
+        raise BadInput(f"--validate {split}: one of {', '.join(SPLITS)}")
     directory = Path(run_dir) / "validation"
     fit_path = directory / "probes_fit.nc"
     source = f"{io.file_sha256(probes_path)} seed {seed + SPLIT_SEED_OFFSET} fraction {HELD_OUT_FRACTION}"
+    if split != "points":
+        source += f" split {split}"
     if not fit_path.is_file() or io.open_dataset(fit_path).attrs.get("validation_source") != source:
         # written only when the probes or the split change: the training stage keys
         # its cache on this file's bytes
@@ -110,7 +145,8 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
     result = {
         "version": VALIDATION_VERSION,
         "probes": probes,
-        "split": {"held_out": int(held_out.size), "fit": int(fit.size), "fraction": HELD_OUT_FRACTION,
+        "split": {"kind": split, "held_out": int(held_out.size), "fit": int(fit.size),
+                  **({"fraction": HELD_OUT_FRACTION} if split == "points" else {"height_m": height}),
                   "seed": int(seed) + SPLIT_SEED_OFFSET, "held_out_indices": held_out.tolist()},
         "held_out_l2": held_out_errors(reconstruction, all_probes, held_out),
         "budget": budget,

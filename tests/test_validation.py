@@ -35,6 +35,18 @@ def _probes_and_field():
     return reconstruction, probes
 
 
+def test_the_height_split_holds_out_one_interior_height():
+    z = np.repeat([0.1, 0.2, 0.3, 0.4], 5)
+    for seed in range(6):
+        fit, held, height = validation.holdout_height(z, seed)
+        assert height in (0.2, 0.3)   # never the lowest or the highest
+        assert np.all(z[held] == height) and np.all(z[fit] != height) and held.size == 5
+        assert np.array_equal(np.sort(np.concatenate([fit, held])), np.arange(z.size))
+    assert {validation.holdout_height(z, seed)[2] for seed in range(20)} == {0.2, 0.3}
+    with pytest.raises(ValueError, match="three or more"):
+        validation.holdout_height(np.repeat([0.1, 0.4], 5), 0)
+
+
 def test_held_out_errors_by_hand():
     reconstruction, probes = _probes_and_field()
     held = np.array([0, 2])
@@ -79,6 +91,19 @@ def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, ca
     capsys.readouterr()
     assert main(["run", "all", *out, "--validate"]) == 0
     assert "validate  up to date" in capsys.readouterr().out
+    # the height split: another validation, every held-out probe on one interior row
+    assert main(["run", "all", *out, "--validate", "height"]) == 0
+    assert "one probe height held out" in capsys.readouterr().out
+    result = json.loads((run_dir / "validation.json").read_text())
+    held = np.array(result["split"]["held_out_indices"])
+    z = probes["z"].values
+    assert result["split"]["kind"] == "height" and np.all(z[held] == result["split"]["height_m"])
+    assert z.min() < result["split"]["height_m"] < z.max() and held.size == 20   # one row of pipe_tiny
+    assert f"(every probe at z = {result['split']['height_m']:.5g} m)" in (
+        tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert main(["run", "all", *out, "--probes", "random640", "--validate", "height"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the random640 probes have none" in err
 
 
 def test_validation_never_reads_the_reference_fields(tmp_path, monkeypatch):
