@@ -191,6 +191,8 @@ GROUPS = {
     "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now.",
     "full": "On the paper's 80 x 560 grid (scene `pipe`): the `default` budget's recipe `fast+lbfgs64` "
             "and it with one more method or value, 24000 iterations.",
+    "fullheight": "As `full`, judged by the height split (`--split height`: the validation model never sees "
+                  "one interior probe height, and is scored on it).",
 }
 
 
