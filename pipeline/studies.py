@@ -114,11 +114,6 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
             cluster.close()
 
 
-def run_strategies(args: argparse.Namespace, case: stages.Case, strategies) -> None:
-    """Every strategy for seed 0 without noise (see :func:`run_cases`)."""
-    run_cases(args, case, [(probes, 0, 0.0) for probes in strategies])
-
-
 def _mean_over_heights(scores: dict, name: str) -> float | None:
     values = [per_height.get(name) for per_height in scores["heights"].values()]
     values = [v for v in values if v is not None]
