@@ -30,7 +30,6 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import os
 import re
 import subprocess
@@ -39,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import io, stages
+from pipeline import io, stages, validation
 
 #: Relative change of the held-out geometric mean beyond which a row is called a change
 #: (one seed: the seed-to-seed spread is not measured here, so smaller changes are not read).
@@ -96,7 +95,7 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
            **{f"l2_{q}": scores["full_field"][q] for q in ("u_z", "eps_s", "theta_s")},
            **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
            "final_loss_physics": physics, "final_loss_data": data}
-    row["heldout_geomean"] = float(math.exp(np.mean([math.log(held[q]) for q in ("u_x", "u_z", "eps_s", "theta_s")])))
+    row["heldout_geomean"] = validation.geometric_mean({q: held[q] for q in validation.QUANTITIES})
     return row
 
 
@@ -218,7 +217,7 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
     base = methods[0]
 
     def over(method, measured):
-        return float(math.exp(np.mean([math.log(tables[split][method]["heldout_geomean"]) for split in measured])))
+        return validation.geometric_mean({split: tables[split][method]["heldout_geomean"] for split in measured})
 
     def cell(value):
         return "n/a" if value is None else f"{value:.0f}" if value >= 100 else f"{value:.3g}"
@@ -296,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", default="",
                         help="methods every row has, joined by + (e.g. lbfgs64: the rows are the current "
                              "recipe and the recipe plus each method); default: none, the plain fast preset")
-    parser.add_argument("--split", choices=("points", "height"), default="points",
+    parser.add_argument("--split", choices=validation.SPLITS, default="points",
                         help="the held-out split that judges the rows (pipeline.validation); a split "
                              "other than the default wants its own --out and --label")
     parser.add_argument("--combine", action="append", default=[],

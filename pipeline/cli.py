@@ -15,6 +15,9 @@ from pathlib import Path
 from cfd.errors import BadInput, SolverFailure
 
 PROBE_SETS = ("heights8", "heights6", "heights4", "heights2", "random640")
+#: --validate's held-out splits (pipeline.validation.SPLITS, kept here so that parsing
+#: the arguments imports nothing heavy)
+VALIDATION_SPLITS = ("points", "height")
 RESULTS = Path("results")
 
 
@@ -72,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     probes(train)
     training(train)
     train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    train.add_argument("--validate", nargs="?", const="points", default=None, choices=("points", "height"),
+    train.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
                        help="also train on the probes less a held-out set and score it -> validation.json: "
                             "points (default) a seeded eighth of the probes, height every probe of one "
                             "interior height")
@@ -94,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     training(run_all)
     run_all.add_argument("--seed", type=int, default=0)
     run_all.add_argument("--noise", type=float, default=0.0)
-    run_all.add_argument("--validate", nargs="?", const="points", default=None, choices=("points", "height"),
+    run_all.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
                          help="add the held-out probe validation (validation.json; a second training): "
                               "points (default) or height, as for run train")
 

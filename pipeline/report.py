@@ -12,8 +12,6 @@ import json
 import subprocess
 from pathlib import Path
 
-import numpy as np
-
 from pipeline import io
 from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
@@ -195,19 +193,20 @@ def held_out_curve_lines(curve: dict | None) -> list[str]:
     """Where along the validation training the held-out error was lowest (geometric
     mean over the quantities), against where the training ended: a user's sign that the
     budget ran past its best point, read without the reference."""
+    from pipeline.validation import geometric_mean
+
     if not curve or not curve.get("step"):
         return []
     names = [name for name in curve if name not in ("step", "wall_s")]
-    table = np.array([[np.nan if v is None else v for v in curve[name]] for name in names], dtype=float)
-    usable = np.all(np.isfinite(table) & (table > 0.0), axis=0)
-    if not usable.any():
+    mean = [geometric_mean({name: curve[name][i] for name in names}) for i in range(len(curve["step"]))]
+    usable = [i for i, value in enumerate(mean) if value is not None]
+    if not usable:
         return []
-    mean = np.full(table.shape[1], np.nan)
-    mean[usable] = np.exp(np.log(table[:, usable]).mean(axis=0))
-    best = int(np.nanargmin(mean))
+    best = min(usable, key=mean.__getitem__)
+    end = "n/a" if mean[-1] is None else f"{mean[-1]:.3g}"
     return [f"Held-out error along the validation training (geometric mean of "
             f"{', '.join(f'`{n}`' for n in names)}, {len(curve['step'])} monitor points): "
-            f"{mean[-1]:.3g} at the end (step {curve['step'][-1]}, {_seconds(curve['wall_s'][-1])}), lowest "
+            f"{end} at the end (step {curve['step'][-1]}, {_seconds(curve['wall_s'][-1])}), lowest "
             f"{mean[best]:.3g} at step {curve['step'][best]} ({_seconds(curve['wall_s'][best])}).", ""]
 
 

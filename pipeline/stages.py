@@ -346,8 +346,7 @@ def stage_validate(case: Case, budget: str = "default", device: str = "cpu", see
     held = "1/8 of the probes" if split == "points" else "one probe height"
     say(f"validate  running      budget {budget!r}, {held} held out -> {case.run_dir / 'validation'}")
     result = validation.validate(case.scene, case.reference_path, case.probes_path, case.run_dir, budget=budget,
-                                 split=split,
-                                 device=device, seed=seed, probes=case.probes, progress=progress)
+                                 device=device, seed=seed, probes=case.probes, progress=progress, split=split)
     validation.write(result, case.validation_path, key)
     held = result["held_out_l2"]
     say(f"validate  wrote        {case.validation_path} (held-out probe L2: "

@@ -90,6 +90,15 @@ def relative_rms(predicted: np.ndarray, measured: np.ndarray) -> float | None:
     return None if scale == 0.0 else float(np.sqrt(np.mean((predicted - measured) ** 2)) / scale)
 
 
+def geometric_mean(errors: dict[str, float | None]) -> float | None:
+    """The geometric mean of held-out errors over their quantities: the one figure a
+    recipe is judged by; None when one of them is missing, zero or not finite."""
+    values = list(errors.values())
+    if not values or any(v is None or not np.isfinite(v) or v <= 0.0 for v in values):
+        return None
+    return float(np.exp(np.mean(np.log(values))))
+
+
 def held_out_points(probes, held_out: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The held-out probes as (points (n, 2) of x, z; {quantity: measured values})."""
     points = np.stack([probes["x"].values[held_out], probes["z"].values[held_out]], axis=1)
