@@ -193,12 +193,12 @@ PRESETS = {
 # the two is not measured yet, so it stays off here.
 PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss_balance="gradient_norm",
                                           mirror=True)
-# The budgets' recipe is ``fast+lbfgs64``: ``fast`` whose last 1000 iterations are the
+# The budgets' recipe was ``fast+lbfgs64``: ``fast`` whose last 1000 iterations are the
 # float64 L-BFGS finish on a collocation draw renewed every 250. Chosen by the same
 # held-out validation over both splits (ablation_pipe.md, methods): lbfgs64 0.027 /
 # 0.056 (-46 %, better on each split); SOAP 0.023 / 0.077 (-41 %); SOAP + lbfgs64
-# 0.021 / 0.067 (-48 %, only 4 % beyond lbfgs64 alone, inside the margin, so SOAP is
-# not added); gradient-norm balancing + lbfgs64 0.019 / 0.041 (-61 %) is left out on
+# 0.021 / 0.067 (-48 %, only 4 % beyond lbfgs64 alone, inside the margin, so SOAP was
+# not added then); gradient-norm balancing + lbfgs64 0.019 / 0.041 (-61 %) is left out on
 # the full-grid evidence above (gradient-norm weights collapsed Theta on pipe.nc, in
 # that run's own held-out validation); Fourier features 0.055, weight factorisation
 # 0.051 (split 0 only, -15 % and -21 %, each short of lbfgs64), RAD 0.073 (+14 %).
@@ -242,8 +242,17 @@ def variant_preset(base: str, methods: tuple[str, ...]) -> Preset:
 
 
 PRESETS.update({f"fast+{method}": variant_preset("fast", (method,)) for method in METHOD_VARIANTS})
-#: The recipe of the ``default`` budget (see the comment above ``METHOD_VARIANTS``).
-RECIPE = "fast+lbfgs64"
+# The budgets' recipe since the full-grid ablation is ``fast+lbfgs64+soap``: the
+# float64 L-BFGS finish above with SOAP instead of Adam before it. On pipe_coarse SOAP
+# added to lbfgs64 was within the margin (above), but on the paper's 80 x 560 grid
+# (ablation_pipe.md, "full" and "fullheight": scene pipe, heights8, seed 0, 24000
+# iterations) the same held-out validation read 0.0158 -> 0.0041 (-74 %) with 1/8 of
+# the probes held out and 0.0675 -> 0.0271 (-60 %) with one whole interior height
+# (z = 0.11325 m) held out: the largest gain of any row on both splits, against lr
+# 3e-2 (-26 % / -31 %) and a 3000-iteration L-BFGS finish (-18 %, height split).
+PRESETS["fast+lbfgs64+soap"] = variant_preset("fast", ("lbfgs64", "soap"))
+#: The recipe of the ``default`` and ``long`` budgets (see the comments above).
+RECIPE = "fast+lbfgs64+soap"
 
 
 @dataclass(frozen=True)
