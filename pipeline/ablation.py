@@ -188,8 +188,8 @@ GROUPS = {
     "values": "The `fast` recipe's own values, one changed at a time (learning rate with its 100:1 decay, "
               "minibatch, data warm-up), over `fast` as it was before this choice.",
     "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now.",
-    "full": "On the paper's 80 x 560 grid (scene `pipe`): the `default` budget's recipe `fast+lbfgs64` "
-            "and it with one more method or value, 24000 iterations.",
+    "full": "On the paper's 80 x 560 grid (scene `pipe`): `fast+lbfgs64`, the `default` budget's recipe "
+            "until this table chose SOAP over it, and it with one more method or value, 24000 iterations.",
     "fullheight": "As `full`, judged by the height split (`--split height`: the validation model never sees "
                   "one interior probe height, and is scored on it).",
 }
