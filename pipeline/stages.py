@@ -146,6 +146,15 @@ def seed_siblings(case: Case) -> dict[int, Case]:
     return dict(sorted(found.items()))
 
 
+def seed_parent(case: Case) -> Case | None:
+    """The seed-0 run whose ``scores.json`` records this run's seed among its spread
+    (see :func:`seed_siblings`); None for a seed-0 run."""
+    match = re.fullmatch(r"(.*)_seed[1-9][0-9]*", case.variant)
+    if match is None:
+        return None
+    return Case(case.scene, case.results, case.probes, case.external_reference, case.name_map, match.group(1))
+
+
 def case_from_args(args: argparse.Namespace) -> Case:
     """The case a command line names: ``--scene``, ``--out``, ``--probes``, ``--reference``."""
     scene = load_scene(getattr(args, "scene", "pipe"))
@@ -568,6 +577,13 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
         if action():
             ran += 1
             _log_stage(case, stage, time.perf_counter() - started, extra)
+    # a new score of seed N changes the spread its seed-0 run records: rescore that run
+    # (its figures follow its scores), so the report never reads a stale spread
+    parent = seed_parent(case)
+    if parent is not None and parent.scores_path.is_file() and parent.reconstruction_path.is_file():
+        if stage_score(parent):
+            stage_figures(parent)
+            ran += 1
     # the report covers the seed-0 runs (with the other seeds' spread): none yet, none to write
     if report and scored_runs(case) and stage_report(case):
         ran += 1

@@ -6,6 +6,7 @@ fakes here (tests/_synthetic_fields.py), the rest is the real pipeline."""
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,6 +132,29 @@ def test_seed_zero_scores_carry_the_other_seeds_spread_and_the_report_shows_it(t
     capsys.readouterr()
     code, text = _run(["run", "all", *TINY, *out], capsys)
     assert code == 0 and "nothing to do" in text
+
+
+def test_a_seed_run_after_seed_zero_brings_the_recorded_spread_up_to_date(tmp_path, fakes, fast_figures,
+                                                                          capsys):
+    """Seeds run after (or beside) seed 0: each new score of seed N rescores seed 0, so
+    its spread and the report never show an earlier training of another seed."""
+    out = ["--out", str(tmp_path / "results")]
+    run = tmp_path / "results" / "pipe_tiny"
+    for seed in (0, 1):
+        assert main(["run", "all", *TINY, *out, "--seed", str(seed)]) == 0
+    assert json.loads((run / "heights8" / "scores.json").read_text())["seeds"]["seeds"] == [0, 1]
+    assert main(["run", "all", *TINY, *out, "--seed", "2"]) == 0
+    members = [json.loads((run / name / "scores.json").read_text())
+               for name in ("heights8", "heights8_seed1", "heights8_seed2")]
+    values = sorted(member["full_field"]["u_z"] for member in members)
+    assert members[0]["seeds"]["seeds"] == [0, 1, 2]
+    assert members[0]["seeds"]["full_field"]["u_z"] == {"median": values[1], "min": values[0], "max": values[2]}
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0 and "nothing to do" in text
+    assert stages.seed_parent(stages.Case(load_scene("pipe_tiny"), Path("r"), "heights8", variant="_noise0.05_seed2")
+                              ).variant == "_noise0.05"
+    assert stages.seed_parent(stages.Case(load_scene("pipe_tiny"), Path("r"), "heights8", variant="_noise0.05")) is None
 
 
 def test_a_seed_spread_counts_a_seed_that_never_reached_the_paper_as_later_than_any():
