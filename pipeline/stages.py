@@ -23,6 +23,7 @@ scene's own results):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -107,11 +108,10 @@ class Case:
         return self.case_dir / "report.md"
 
     def with_probes(self, probes: str) -> "Case":
-        return Case(self.scene, self.results, probes, self.external_reference, self.name_map, self.variant)
+        return dataclasses.replace(self, probes=probes)
 
     def with_variant(self, seed: int, noise: float) -> "Case":
-        return Case(self.scene, self.results, self.probes, self.external_reference, self.name_map,
-                    variant_name(seed, noise))
+        return dataclasses.replace(self, variant=variant_name(seed, noise))
 
 
 def linked_case(scene: Scene, results: Path, probes: str, reference: Path) -> Case:
@@ -141,8 +141,7 @@ def seed_siblings(case: Case) -> dict[int, Case]:
     for path in case.case_dir.iterdir():
         match = pattern.fullmatch(path.name)
         if match and (path / "scores.json").is_file():
-            found[int(match.group(1))] = Case(case.scene, case.results, case.probes, case.external_reference,
-                                              case.name_map, f"{case.variant}_seed{match.group(1)}")
+            found[int(match.group(1))] = dataclasses.replace(case, variant=f"{case.variant}_seed{match.group(1)}")
     return dict(sorted(found.items()))
 
 
@@ -152,7 +151,7 @@ def seed_parent(case: Case) -> Case | None:
     match = re.fullmatch(r"(.*)_seed[1-9][0-9]*", case.variant)
     if match is None:
         return None
-    return Case(case.scene, case.results, case.probes, case.external_reference, case.name_map, match.group(1))
+    return dataclasses.replace(case, variant=match.group(1))
 
 
 def case_from_args(args: argparse.Namespace) -> Case:
