@@ -229,6 +229,10 @@ SETTING_VARIANTS = {
     "warmup2000": {"data_warmup": 2000},
     # the L-BFGS finish three times as long (with lbfgs64; the Adam phase is shorter by as much)
     "lbfgs3000": {"polish_iterations": 3000},
+    # the data weight's sigmoid ending lower (paper: 0.7 -> 0.3), more weight on the
+    # physics at the end: for noisy probes, which the data term would otherwise fit
+    "wmin0.1": {"weight": DynamicWeight(w_min=0.1)},
+    "wmin0.03": {"weight": DynamicWeight(w_min=0.03)},
 }
 
 

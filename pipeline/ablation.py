@@ -80,11 +80,11 @@ def final_losses(model_path: Path) -> tuple[float, float]:
 
 
 def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes: str, seed: int,
-            split: str = "points") -> dict:
+            split: str = "points", noise: float = 0.0) -> dict:
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
-    case = row_case(scene, out, label + (f"_seed{seed}" if seed else ""), probes)
-    stages.stage_sample(case, seed=seed)
+    case = row_case(scene, out, label + stages.variant_name(seed, noise), probes)
+    stages.stage_sample(case, seed=seed, noise=noise)
     stages.stage_train(case, budget=budget, progress=True)
     stages.stage_score(case)
     stages.stage_validate(case, budget=budget, seed=seed, progress=True, split=split)
@@ -131,7 +131,7 @@ def _commit() -> str:
 
 
 def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,
-                 probes: str, seed: int, label: str = "") -> tuple[Path, Path]:
+                 probes: str, seed: int, label: str = "", noise: float = 0.0) -> tuple[Path, Path]:
     directory.mkdir(parents=True, exist_ok=True)
     stem = f"ablation_{scene}" + (f"_{label}" if label else "") + (f"_seed{seed}" if seed else "")
     csv_path = directory / f"{stem}.csv"
@@ -149,7 +149,8 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
     lines = [
         f"# Ablation of the PINN methods over the `fast` preset, scene `{scene}`",
         "",
-        f"Probes `{probes}`, seed {seed}, {iterations} iterations per row (the same for every row), "
+        f"Probes `{probes}`" + (f" with relative noise {noise:g} (held-out probes noisy too)" if noise else "")
+        + f", seed {seed}, {iterations} iterations per row (the same for every row), "
         f"one torch thread; machine: {stages.machine_description()}; code: {_commit()}.",
         "",
         f"Command: `{command}`",
@@ -289,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="results tree of the runs (required unless --summarise)")
     parser.add_argument("--probes", default="heights8")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise", type=float, default=0.0,
+                        help="relative probe noise of every row (pipeline run sample --noise); the held-out "
+                             "probes are noisy too, as a user's would be; wants its own --label")
     parser.add_argument("--iterations", type=int, default=BUDGETS["default"].iterations)
     parser.add_argument("--methods", default=",".join(METHOD_VARIANTS),
                         help="comma-separated methods, each a row alone")
@@ -333,20 +337,23 @@ def main(argv: list[str] | None = None) -> int:
                              f"{', '.join([*METHOD_VARIANTS, *SETTING_VARIANTS])}")
     # the runs' directory is this machine's; the table names the commit instead
     command = "python -m pipeline.ablation " + " ".join(
-        [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}",
-         f"--iterations {args.iterations}", f"--methods {args.methods}"]
+        [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}"]
+        + ([f"--noise {args.noise:g}"] if args.noise else [])
+        + [f"--iterations {args.iterations}", f"--methods {args.methods}"]
         + ([f"--base {args.base}"] if args.base else []) + ([f"--split {args.split}"] if args.split != "points" else [])
         + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else []))
     rows = []
     for variant in variants:
         started = time.perf_counter()
-        rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed, args.split))
+        rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed, args.split,
+                            args.noise))
         print(f"ablation: {rows[-1]['method']} done in {time.perf_counter() - started:.0f} s: "
               f"held-out geomean {rows[-1]['heldout_geomean']:.3g}", flush=True)
         verdicts(rows)
-        write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed, args.label)
+        write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed, args.label,
+                     args.noise)
     for path in write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed,
-                             args.label):
+                             args.label, args.noise):
         print(f"ablation: wrote {path}")
     return 0
 

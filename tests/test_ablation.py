@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 
+import pytest
+
+from cfd.scene import load_scene
 from pipeline import ablation
 
 
@@ -73,3 +77,33 @@ def test_the_summary_keeps_each_scene_its_own_tables(tmp_path):
     text = ablation.summarise(tmp_path, ("toy", "toy_big"), tmp_path / "ablation_pipe.md").read_text()
     assert text.index("## `toy`: The methods") < text.index("## `toy_big`: The methods")
     assert text.count("helps (-50 %)") == 2
+
+
+def test_the_data_weight_variants_end_the_sigmoid_lower_by_hand():
+    """wmin0.1: w_data = 0.1 + 0.6 / (1 + e^(10 (k/K - 0.5))): 0.7 - 0.6 / (1 + e^5) = 0.6960
+    at the start, 0.4 halfway, 0.1 + 0.6 / (1 + e^5) = 0.1040 at the end; the rest of
+    the recipe as it was."""
+    from pinn.training import variant_preset
+
+    base, low = variant_preset("fast", ("lbfgs64", "soap")), variant_preset("fast", ("lbfgs64", "soap", "wmin0.1"))
+    assert [round(low.weight.data_weight(k, 100), 4) for k in (0, 50, 100)] == [0.6960, 0.4, 0.1040]
+    assert round(base.weight.data_weight(100, 100), 4) == 0.3027  # 0.3 + 0.4 / (1 + e^5)
+    assert dataclasses.replace(low, name=base.name, weight=base.weight) == base
+
+
+def test_a_noisy_ablation_row_samples_noisy_probes_in_its_own_tree(tmp_path, monkeypatch):
+    """--noise reaches the row's probes (a user's held-out probes are noisy too) and the
+    row's directory, so a noise-free row of the same method is another run."""
+    calls = {}
+
+    def sample(case, seed=0, noise=0.0):
+        calls["sample"] = (case.run_dir, seed, noise)
+        raise StopIteration
+
+    monkeypatch.setattr(ablation.stages, "stage_sample", sample)
+    scene = load_scene("pipe_tiny")
+    with pytest.raises(StopIteration):
+        ablation.run_row(scene, tmp_path, ("soap",), 10, "heights8", 1, noise=0.05)
+    run_dir, seed, noise = calls["sample"]
+    assert (seed, noise) == (1, 0.05)
+    assert run_dir.relative_to(tmp_path).parts[:2] == ("runs", "fast+soap_noise0.05_seed1")
