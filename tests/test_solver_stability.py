@@ -16,8 +16,13 @@ STABILITY = [name for name in builtin_scene_names() if name.startswith("stabilit
 KNOWN_GAPS = {
     "stability_dense_inlet": "friction holds the packing past t = 0.8 s (without it the run stopped at "
                              "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min",
-    "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s: "
-                              "the linearised correction overshoots the steep plastic pressure",
+    "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
+                              "only the linearised correction's overshoot: with each sweep's rise of eps held "
+                              "below the ceiling (fraction to the boundary) the run reached t = 2 s, but the "
+                              "whole channel sat at the ceiling with u_z ~ 0 above z = 0.25 m and mass balance "
+                              "1.0 (inflow absorbed, nothing out): a jam passed as converged, so not kept. The "
+                              "uniform initial plug at 0.6 has no pressure gradient, and the wall's Coulomb "
+                              "stress p_f sin(phi) (2e4 Pa) stops it in ~0.015 s",
     "stability_gravity_against_fast": "the slow wall layers fall back and compact; with friction the steps "
                                       "shrink to 1e-4 s at t = 1.4 s",
 }
