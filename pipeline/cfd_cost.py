@@ -274,10 +274,14 @@ def main(args: argparse.Namespace) -> int:
     grids = parse_grids(args.grids) if getattr(args, "grids", None) else DEFAULT_GRIDS
     schemes = tuple(args.schemes.split(",")) if getattr(args, "schemes", None) else DEFAULT_SCHEMES
     results = Path(args.out)
-    rungs = ladder(base, grids, schemes, results)
     if not getattr(args, "tabulate_only", False):
-        run_rungs(rungs)
-    rows, convergence = tabulate(rungs)
+        run_rungs(ladder(base, grids, schemes, results))
+    # --grids and --schemes choose what runs; the table holds every rung on disk, so
+    # that one rung run alone (e.g. --schemes upwind) is compared with the finest
+    # second-order field of an earlier call instead of finding none
+    every_grid = tuple(sorted(set(DEFAULT_GRIDS) | set(grids)))
+    every_scheme = tuple(dict.fromkeys(DEFAULT_SCHEMES + schemes))
+    rows, convergence = tabulate(ladder(base, every_grid, every_scheme, results))
     stem = f"cost_cfd_{base.name}"
     write_outputs(rows, convergence, results / "studies", stem)
     stages.say(f"study     wrote        {results / 'studies' / stem}.md, .csv, .png")

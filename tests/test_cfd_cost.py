@@ -93,3 +93,8 @@ def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert out.count("up to date") == 2 and " cfd " not in out
+    # one scheme asked for: it is up to date, and the table still holds both, against
+    # the second-order field of the first call
+    assert main(args + ["--schemes", "upwind"]) == 0
+    rows = (tmp_path / "studies" / "cost_cfd_pipe_tiny.csv").read_text().splitlines()
+    assert {row.split(",")[2] for row in rows[1:]} == {"upwind", "van_leer"}
