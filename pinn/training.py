@@ -111,6 +111,9 @@ class Preset:
     * ``collocation_sampling``: "uniform" or "rad", residual-based adaptive draws
       refreshed every ``rad_every`` steps with exponent ``rad_k`` and uniform share
       ``rad_c`` (:mod:`pinn.sampling`).
+    * ``residual_scaling``: "global" (paper: each equation's residual over one scale of
+      the scene, :func:`pinn.residuals.residual_scales`) or "local", each point's residual
+      also over the size of its own equation's terms there (:func:`locally_scaled`).
     """
 
     name: str
@@ -139,6 +142,7 @@ class Preset:
     rad_every: int = 500
     rad_k: float = 1.0
     rad_c: float = 1.0
+    residual_scaling: str = "global"
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -153,7 +157,8 @@ class Preset:
 
 #: Preset fields added after runs were first recorded (see :meth:`Budget.settings`).
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
-                     "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c")
+                     "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
+                     "residual_scaling")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -213,6 +218,7 @@ METHOD_VARIANTS = {
     "fourier": {"fourier_features": 16},
     "rwf": {"weight_factorisation": True},
     "rad": {"collocation_sampling": "rad"},
+    "localres": {"residual_scaling": "local"},
 }
 
 
@@ -396,6 +402,53 @@ def physics_losses(model: GranularPINN, points: torch.Tensor, scene: Scene,
     residuals = residuals_of(model, points, scene)
     scales = residual_scales(scene)
     return {f"loss_{eq}": ((residuals[eq] / scales[eq]) ** 2).mean() for eq in EQUATIONS}
+
+
+#: The floor of the local scale of :func:`locally_scaled`, as a fraction of the RMS of
+#: the local scales over the step's collocation points.
+LOCAL_SCALE_FLOOR = 0.1
+
+
+def locally_scaled(residuals_of):
+    """``residuals_of`` with each point's residual reweighted by the size of its own
+    equation's terms there (``residual_scaling = "local"``).
+
+    Why: with one scale per equation (the paper's rho u0^n / L), the entry region, where
+    the flow develops and every term is large, holds 92-97 % of each equation's squared
+    residual (measured on the committed heights8 run, z < 0.15 m, 18 % of the domain);
+    the developed flow's terms are 8-16x smaller, so the PINN there satisfies z-momentum
+    and energy only to 18 % and 25 % of their largest term (the CFD reference: 5 % and 6 %,
+    ``pipeline check --residual``), and from two probe heights (``heights2``) to 78 % and
+    59 %. Here the residual r_i at point i is multiplied by sqrt(w_i),
+
+        w_i = mean_j(sigma_j^2) / sigma_i^2,  sigma_i = s_i / S + LOCAL_SCALE_FLOOR rms_j(s_j / S),
+
+    s_i the largest |term| of the equation at point i (:func:`pinn.residuals.steady_residuals`
+    with ``terms=True``), S the equation's global scale; no gradient flows through w. A
+    residual that is the same fraction of its local terms everywhere then costs what it
+    costs under the global scale, so the balance with the data term is kept while every
+    region's relative residual counts alike. The floor keeps points where every term
+    vanishes (u_x on the axis) from taking the weight."""
+
+    def scaled(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError("locally scaled residuals have no separate terms")
+        balance = residuals_of(model, points, scene, terms=True)
+        scales = residual_scales(scene)
+        out = {}
+        for equation, parts in balance.items():
+            values = list(parts.values())
+            residual = values[0]
+            for value in values[1:]:
+                residual = residual + value
+            with torch.no_grad():
+                size = torch.stack([value.abs() for value in values]).amax(dim=0) / scales[equation]
+                sigma = size + LOCAL_SCALE_FLOOR * size.pow(2).mean().sqrt()
+                weight = sigma.pow(2).mean() / sigma.pow(2)
+            out[equation] = residual * weight.sqrt()
+        return out
+
+    return scaled
 
 
 def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torch.Tensor]:
@@ -745,6 +798,10 @@ def train(
     batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
 
     residuals_of = RESIDUAL_FUNCTIONS[budget.residuals]
+    if preset.residual_scaling == "local":
+        residuals_of = locally_scaled(residuals_of)
+    elif preset.residual_scaling != "global":
+        raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
     compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)
     polish_start = total - min(preset.polish_iterations, total)
     polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile, residuals_of)

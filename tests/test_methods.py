@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from cfd.scene import load_scene
 from pinn import jets, training
 from pinn.network import GranularPINN
-from pinn.residuals import autograd_residuals, jet_residuals
+from pinn.residuals import autograd_residuals, jet_residuals, residual_scales
 from pinn.training import PRESETS, Budget, Preset, TrainingProblem, build_model, train
 from pinn.weighting import GradientNormBalance
 
@@ -466,3 +466,55 @@ def test_methods_added_later_are_recorded_only_when_set():
     for method in ("soap", "fourier", "rwf", "rad"):
         recorded = training.BUDGETS[f"default+{method}"].settings()["preset"]
         assert all(recorded[key] == value for key, value in training.METHOD_VARIANTS[method].items())
+
+
+def _two_point_terms(model, points, scene, *, terms=False):
+    """Mass terms at two points, in units of the global scale S: sizes 1 and 0.01,
+    residuals 0.1 and 0.001 (10 % of the local terms at each); the other equations
+    with equal sizes everywhere."""
+    scale = residual_scales(scene)
+    mass = {"flux_x": torch.tensor([1.0, 0.01]) * scale["mass"], "flux_z": torch.tensor([-0.9, -0.009]) * scale["mass"]}
+    flat = {eq: {"a": torch.tensor([2.0, 2.0]) * scale[eq], "b": torch.tensor([-1.5, -1.0]) * scale[eq]}
+            for eq in ("momentum_x", "momentum_z", "energy")}
+    return {"mass": mass, **flat}
+
+
+def test_local_residual_scaling_by_hand():
+    """sigma = size + 0.1 rms(size) = 1.070714, 0.080714; w = mean(sigma^2) / sigma^2 =
+    0.502841, 88.48671; the residuals 0.1 S, 0.001 S become 0.0709113 S, 0.00940674 S:
+    the point whose terms are 100x smaller now weighs 0.13 of the other, not 1e-4. Where
+    the sizes are equal (the other equations) nothing changes."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+    scaled = training.locally_scaled(_two_point_terms)(None, None, scene)
+    assert np.allclose((scaled["mass"] / scale["mass"]).numpy(), [0.0709113, 0.00940674], rtol=1e-5)
+    for eq in ("momentum_x", "momentum_z", "energy"):
+        assert np.allclose((scaled[eq] / scale[eq]).numpy(), [0.5, 1.0], rtol=1e-6)
+
+
+def test_local_residual_scaling_is_recorded_in_the_settings():
+    """The preset option reaches the loss: a few steps with it give other weights than
+    without, and the budget's settings name it (runs without keep their keys)."""
+    base = training.variant_preset("fast", ("soap",))
+    local = training.variant_preset("fast", ("soap", "localres"))
+    assert local.residual_scaling == "local" and base.residual_scaling == "global"
+    training.PRESETS.setdefault(local.name, local)
+    budget = dataclasses.replace(training.BUDGETS["default"], name="t-local", preset=local.name)
+    assert budget.settings()["preset"]["residual_scaling"] == "local"
+    assert "residual_scaling" not in dataclasses.replace(budget, preset="fast").settings()["preset"]
+
+
+def test_local_residual_scaling_changes_the_training_and_lowers_its_loss(monkeypatch):
+    """Through train() (the compiled-path wrapper as the budgets use it): another
+    trajectory than the global scale, the loss down from the first physics steps."""
+    local = dataclasses.replace(BASE, name="local", residual_scaling="local")
+    plain, _ = run(BASE, monkeypatch)
+    scaled, result = run(local, monkeypatch)
+    assert not same_weights(plain, scaled)
+    log = result.state["history"]["log"]
+    assert log["loss"][-1] < log["loss"][7]
+
+
+def test_an_unknown_residual_scaling_is_named(monkeypatch):
+    with pytest.raises(ValueError, match="unknown residual scaling 'pointwise'"):
+        run(dataclasses.replace(BASE, name="bad", residual_scaling="pointwise"), monkeypatch)
