@@ -218,6 +218,10 @@ METHOD_VARIANTS = {
     "fourier": {"fourier_features": 16},
     "rwf": {"weight_factorisation": True},
     "rad": {"collocation_sampling": "rad"},
+    # measured, not kept: on pipe.nc, heights8, 24000 iterations over fast+lbfgs64+soap,
+    # the height split (z = 0.11325 m held out, seed 0) went 0.0271 -> 0.0333 (+23 %;
+    # u_z 5.9e-3 -> 1.1e-2), while the developed-region z-momentum residual of that
+    # validation model was still 17 % of its largest term
     "localres": {"residual_scaling": "local"},
 }
 
@@ -305,7 +309,15 @@ BUDGETS = {
                     max_wall_s=240.0),
     # What `pipeline run all` uses: ~8-15 min at the 20-35 steps/s measured here
     # (the slower decay of 24000 steps beat 16000 at equal wall time), never more than
-    # 17 min of training.
+    # 17 min of training. The length against twice it (``long``), by held-out probes
+    # (validation.json, scene pipe, heights8, this recipe; geometric mean of the held-out
+    # L2 of u_x, u_z, eps_s, theta_s): points split, seed 0, 0.00408 -> 0.00333 (-18 %);
+    # points split, seed 1, 0.00718 -> 0.00588 (-18 %); height split (z = 0.11325 m held
+    # out), seed 0, 0.0271 -> 0.0251 (-7 %, inside the ablation's 10 % margin). u_x got
+    # worse on both points splits (0.0143 -> 0.0154, 0.0206 -> 0.0230). Better on every
+    # split, beyond the margin on two of three: ``long`` is the candidate for the next
+    # remake of every committed result; the default stays here until that remake, so
+    # that the committed results and this budget agree.
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
