@@ -221,7 +221,10 @@ METHOD_VARIANTS = {
     # measured, not kept: on pipe.nc, heights8, 24000 iterations over fast+lbfgs64+soap,
     # the height split (z = 0.11325 m held out, seed 0) went 0.0271 -> 0.0333 (+23 %;
     # u_z 5.9e-3 -> 1.1e-2), while the developed-region z-momentum residual of that
-    # validation model was still 17 % of its largest term
+    # validation model was still 17 % of its largest term. On heights2 (seed 0; its
+    # held-out points cannot see between the heights, so shown only) the developed-region
+    # residuals fell (z-momentum 71 % -> 59 %, energy 59 % -> 46 %) and the full field got
+    # worse (u_z 0.29 -> 0.37, eps_s 0.34 -> 0.56)
     "localres": {"residual_scaling": "local"},
 }
 
