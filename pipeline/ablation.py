@@ -193,6 +193,9 @@ GROUPS = {
             "until this table chose SOAP over it, and it with one more method or value, 24000 iterations.",
     "fullheight": "As `full`, judged by the height split (`--split height`: the validation model never sees "
                   "one interior probe height, and is scored on it).",
+    "noise": "heights8 with 5 % relative probe noise (`--noise 0.05`; the held-out probes are noisy too, "
+             "so each held-out L2 carries the noise itself, about 0.05): the end of the data weight's "
+             "sigmoid lowered, over the `default` budget's recipe, 24000 iterations.",
 }
 
 
