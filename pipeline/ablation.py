@@ -118,14 +118,18 @@ def verdicts(rows: list[dict]) -> None:
         row["verdict"] = f"{word} ({100 * change:+.0f} %)"
 
 
+#: What ``_commit`` checks for uncommitted changes.
+CODE_PATHS = ("cfd", "pinn", "pipeline", "pyproject.toml")
+
+
 def _commit() -> str:
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
                               text=True, check=True).stdout.strip()
-        # tracked files only: the tables this run writes (and other runs' outputs) are
-        # untracked until committed, and are not a change of the code
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        # the code only: the tables this run writes, and other runs' results beside it,
+        # are not a change of the code that made the rows
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", *CODE_PATHS], cwd=root,
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
