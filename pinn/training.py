@@ -243,7 +243,9 @@ SETTING_VARIANTS = {
     # the L-BFGS finish three times as long (with lbfgs64; the Adam phase is shorter by as much)
     "lbfgs3000": {"polish_iterations": 3000},
     # the data weight's sigmoid ending lower (paper: 0.7 -> 0.3), more weight on the
-    # physics at the end: for noisy probes, which the data term would otherwise fit
+    # physics at the end: for noisy probes, which the data term would otherwise fit.
+    # Measured, not kept (ablation_pipe_noise.md: heights8 at 5 % noise, seed 0, the
+    # noisy held-out probes): 0.0643 -> 0.0694 (wmin0.1, +8 %) and 0.0763 (wmin0.03, +19 %)
     "wmin0.1": {"weight": DynamicWeight(w_min=0.1)},
     "wmin0.03": {"weight": DynamicWeight(w_min=0.03)},
 }
