@@ -455,9 +455,7 @@ def locally_scaled(residuals_of):
         out = {}
         for equation, parts in balance.items():
             values = list(parts.values())
-            residual = values[0]
-            for value in values[1:]:
-                residual = residual + value
+            residual = sum(values[1:], values[0])
             with torch.no_grad():
                 size = torch.stack([value.abs() for value in values]).amax(dim=0) / scales[equation]
                 sigma = size + LOCAL_SCALE_FLOOR * size.pow(2).mean().sqrt()
