@@ -2,7 +2,9 @@
 
 The residual is the one the PINN is trained on (:func:`pinn.residuals.steady_residuals`,
 SPEC section 1 with the corrected sign), evaluated with finite-difference jets on the
-field's own grid (second-order central differences, one-sided at the edges). For each
+field's own grid (fourth-order central differences inside a uniform grid, second
+order next to its edges and on a stretched one:
+:func:`pinn.residuals.axis_derivatives`). For each
 equation the figure is
 
     r = RMS(residual) / max_terms RMS(term)

@@ -25,7 +25,7 @@ object that says how to take ``grad`` of a quantity. Three calculi serve three u
   training path;
 * :class:`AutogradCalculus` -- nested reverse-mode autograd with ``create_graph``, the
   usual PINN way, kept as the reference the jets are tested against;
-* :func:`finite_difference_fields` -- jets built by central differences from a gridded
+* :func:`finite_difference_fields` -- jets built by finite differences from a gridded
   field, so the same residual can be evaluated on the CFD reference (the consistency
   check between the two stages).
 
@@ -223,18 +223,53 @@ def autograd_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, 
     return steady_residuals(model(points), scene, AutogradCalculus(points), terms=terms)
 
 
+#: Axes whose steps agree to this relative tolerance count as uniform and get the
+#: fourth-order differences of :func:`axis_derivatives`.
+UNIFORM_STEP_RTOL = 1e-6
+
+
+def axis_derivatives(values: np.ndarray, coordinate: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """(first, second) derivative of ``values`` along ``axis``, whose points are
+    ``coordinate``.
+
+    On a uniform axis of five points or more: fourth-order central differences
+    (five points) wherever two neighbours lie on each side; next to the edges the
+    second-order central ones (the compact three-point stencil for the second
+    derivative); at the edges one-sided second order. On any other axis, numpy's
+    ``gradient`` (second order, ``edge_order=2``) and, for the second derivative, the
+    gradient of the gradient. Fourth order matters on a CFD grid: the second-order
+    differences of a 160 x 1120 field sampled every other cell (so on 80 x 560
+    spacing) read 10.6 % in the developed region's x-momentum against 3.8 % on the
+    field's own grid, so on the paper's grid they measured mostly themselves; the
+    fourth-order ones read 2.4 % and 2.25 % (``pipeline check --residual``, README)."""
+    first = np.gradient(values, coordinate, axis=axis, edge_order=2)
+    steps = np.diff(coordinate)
+    if coordinate.size < 5 or not np.allclose(steps, steps[0], rtol=UNIFORM_STEP_RTOL, atol=0.0):
+        return first, np.gradient(first, coordinate, axis=axis, edge_order=2)
+    h = float(np.mean(steps))
+    f = np.moveaxis(values, axis, 0)
+    second = np.empty_like(f)
+    second[1:-1] = (f[2:] - 2.0 * f[1:-1] + f[:-2]) / h ** 2
+    second[0] = (2.0 * f[0] - 5.0 * f[1] + 4.0 * f[2] - f[3]) / h ** 2
+    second[-1] = (2.0 * f[-1] - 5.0 * f[-2] + 4.0 * f[-3] - f[-4]) / h ** 2
+    second[2:-2] = (-f[4:] + 16.0 * f[3:-1] - 30.0 * f[2:-2] + 16.0 * f[1:-3] - f[:-4]) / (12.0 * h ** 2)
+    np.moveaxis(first, axis, 0)[2:-2] = (-f[4:] + 8.0 * f[3:-1] - 8.0 * f[1:-3] + f[:-4]) / (12.0 * h)
+    return first, np.moveaxis(second, 0, axis)
+
+
 def finite_difference_fields(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray],
                              dtype: torch.dtype = torch.float64) -> Fields:
-    """Order-2 jets of gridded fields (arrays of shape (len(z), len(x))) by central
-    differences (second order inside, one-sided second order at the edges, numpy's
-    ``gradient`` with ``edge_order=2``); the mixed derivative is d/dz of d/dx. The jets
-    are flattened row-major, so point ``j * len(x) + i`` is ``(x[i], z[j])``."""
+    """Order-2 jets of gridded fields (arrays of shape (len(z), len(x))) by finite
+    differences along each axis (:func:`axis_derivatives`: fourth order inside a
+    uniform grid); the mixed derivative is d/dz of d/dx. The jets are flattened
+    row-major, so point ``j * len(x) + i`` is ``(x[i], z[j])``."""
+    x, z = np.asarray(x, dtype=np.float64), np.asarray(z, dtype=np.float64)
+
     def jet_of(values: np.ndarray) -> Jet:
         values = np.asarray(values, dtype=np.float64)
-        f_z, f_x = np.gradient(values, z, x, edge_order=2)
-        f_xz = np.gradient(f_x, z, axis=0, edge_order=2)
-        f_xx = np.gradient(f_x, x, axis=1, edge_order=2)
-        f_zz = np.gradient(f_z, z, axis=0, edge_order=2)
+        f_x, f_xx = axis_derivatives(values, x, axis=1)
+        f_z, f_zz = axis_derivatives(values, z, axis=0)
+        f_xz = axis_derivatives(f_x, z, axis=0)[0]
         stacked = np.stack([values, f_x, f_z, f_xx, f_xz, f_zz]).reshape(6, -1)
         return Jet(torch.as_tensor(stacked, dtype=dtype))
 

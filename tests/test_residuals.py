@@ -13,7 +13,8 @@ import torch
 from cfd.scene import Effects, Friction, load_scene
 from pinn.jets import Jet
 from pinn.network import Fields, GranularPINN
-from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, finite_difference_residuals,
+from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, axis_derivatives,
+                            finite_difference_residuals,
                             jet_residuals, residual_scales, steady_residuals)
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -173,22 +174,62 @@ def exact_residuals(x: np.ndarray, z: np.ndarray, scene) -> dict[str, np.ndarray
     return {k: v.numpy().reshape(xx.shape) for k, v in residuals.items()}
 
 
-def test_finite_difference_residuals_converge_at_second_order():
+def _difference_errors(grids, spacing=np.linspace):
+    """Largest error of the finite-difference residuals of the manufactured field
+    against its exact ones, relative to the exact residual's largest value, per
+    equation, on ``grids`` points per axis, at the points of the coarsest grid two or
+    more cells from its edges."""
     scene = scene_with()
     errors = []
-    for refinement in (1, 2):
-        x = np.linspace(-0.05, 0.05, 20 * refinement + 1)
-        z = np.linspace(0.2, 0.6, 20 * refinement + 1)
+    for count in grids:
+        refinement = (count - 1) // (grids[0] - 1)
+        x = spacing(-0.05, 0.05, count)
+        z = spacing(0.2, 0.6, count)
         xx, zz = np.meshgrid(x, z)
         by_differences = finite_difference_residuals(x, z, manufactured_fields(xx, zz), scene)
         exact = exact_residuals(x, z, scene)
-        interior = (slice(2 * refinement, -2 * refinement, refinement),) * 2  # the same points on both grids
+        interior = (slice(2 * refinement, -2 * refinement, refinement),) * 2  # the same points on every grid
         errors.append({k: np.abs(by_differences[k] - exact[k])[interior].max() / np.abs(exact[k]).max()
                        for k in EQUATIONS})
+    return errors
+
+
+def test_finite_difference_residuals_converge_at_fourth_order_on_a_uniform_grid():
+    errors = _difference_errors((21, 41))
     for equation in EQUATIONS:
         order = np.log2(errors[0][equation] / errors[1][equation])
-        assert errors[1][equation] < 1e-2, equation
-        assert order > 1.8, f"{equation}: observed order {order:.2f}"
+        assert errors[1][equation] < 1e-5, equation
+        assert order > 3.8, f"{equation}: observed order {order:.2f}"
+
+
+def test_finite_difference_residuals_converge_at_second_order_on_a_stretched_grid():
+    """A geometric grid (each step 1.5 % longer than the last, so refined grids keep the
+    coarse points only approximately; compared at the coarse grid's points anyway, since
+    the stretch is smooth) falls back to numpy's second-order differences."""
+    def stretched(start, stop, count):
+        steps = 1.015 ** (np.arange(count - 1) * 20.0 / (count - 1))
+        return start + (stop - start) * np.concatenate([[0.0], np.cumsum(steps)]) / steps.sum()
+
+    errors = _difference_errors((21, 41), spacing=stretched)
+    for equation in EQUATIONS:
+        order = np.log2(errors[0][equation] / errors[1][equation])
+        assert 1.8 < order < 2.3, f"{equation}: observed order {order:.2f}"
+
+
+def test_axis_derivatives_are_exact_for_a_quartic_inside_a_uniform_grid():
+    """The five-point stencils differentiate polynomials up to degree 4 exactly: for
+    f = x^4, f' = 4 x^3 and f'' = 12 x^2 to round-off at every point two cells from the
+    edges; next to an edge the second derivative is the compact three-point one."""
+    x = np.linspace(0.0, 1.0, 11)
+    values = np.repeat((x ** 4)[None, :], 3, axis=0)
+    first, second = axis_derivatives(values, x, axis=1)
+    assert np.allclose(first[:, 2:-2], 4.0 * x[2:-2] ** 3, rtol=0.0, atol=1e-12)
+    assert np.allclose(second[:, 2:-2], 12.0 * x[2:-2] ** 2, rtol=0.0, atol=1e-10)
+    # next to the edge the compact stencil: (f2 - 2 f1 + f0) / h^2 by hand at x = 0.1
+    assert second[0, 1] == pytest.approx((0.2 ** 4 - 2.0 * 0.1 ** 4) / 0.01, rel=1e-12)
+    # the other axis, unchanged
+    along_z, _ = axis_derivatives(values, np.array([0.0, 1.0, 2.0]), axis=0)
+    assert np.allclose(along_z, 0.0)
 
 
 def _reference(name: str = "pipe") -> Path:
@@ -227,9 +268,10 @@ def test_cfd_reference_satisfies_the_pinn_residual_in_the_developed_region():
     """The PINN's residual code on the CFD reference (finite-difference jets): small
     against the size of its terms, and the corrected sign of div(tau) fits the CFD
     field far better than the paper's printed one (a sign or closure mismatch between
-    the two stages would show here). Measured on pipe.nc (80 x 560, van Leer): residual /
-    largest term 0.049 (mass), 0.115 (x), 0.054 (z), 0.060 (energy); the upwind reference
-    it replaced gave 0.11, 0.13, 0.09, 0.07. The paper's sign fits 4x (x) and 12x (z) worse."""
+    the two stages would show here). Measured on pipe.nc (80 x 560, van Leer) with the
+    fourth-order differences: residual / largest term 0.059 (mass), 0.077 (x), 0.033 (z),
+    0.042 (energy); the upwind 80 x 560 field gives 0.11, 0.10, 0.075, 0.060. The
+    paper's sign fits 6x (x) and 17x (z) worse."""
     balance = developed_region_balance(_reference())
     for equation, entry in balance.items():
         assert entry["residual"] < 0.2 * entry["largest_term"], (equation, entry)
