@@ -14,7 +14,10 @@ fields: per scheme and field, the order in L2, p = log2(d_4h / d_2h) with d_4h t
 relative difference of the 4h field from the 2h one averaged onto it (and d_2h likewise
 from h), and the finest field's own discretisation error that it implies,
 d_2h / (2^p - 1): how far that field lies from the grid-converged one, the floor a
-reconstruction that solves the continuous equations cannot be scored below.
+reconstruction that solves the continuous equations cannot be scored below. And per
+rung, how well it satisfies the continuous steady equations: the developed-region
+residual of ``pipeline check --residual`` (:func:`pinn.consistency.field_consistency`),
+per equation, relative to its largest term.
 
 Every rung is an ordinary CFD stage (:func:`pipeline.cfd_stage.run_cfd`): it is
 skipped when its file is up to date, resumes from its checkpoint after an
@@ -36,6 +39,7 @@ import numpy as np
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene, parse_scene
 from pipeline import cfd_stage, io, stages
+from pinn.residuals import EQUATIONS
 from pipeline.score import l2_relative_error
 
 DEFAULT_GRIDS = ((20, 140), (40, 280), (80, 560), (160, 1120))
@@ -157,6 +161,7 @@ def tabulate(rungs: list[Rung]) -> tuple[list[dict], dict]:
                "against": f"{finest[0]}x{finest[1]} {finest[2]}"}
         for name in COMPARED:
             row[f"l2_{name}"] = l2_relative_error(dataset[name].values, coarsened(truth[name].values, factor))
+        row.update(consistency_row(dataset, rung.scene))
         rows.append(row)
     convergence = {}
     for scheme in sorted({row["convection"] for row in rows}):
@@ -173,6 +178,15 @@ def tabulate(rungs: list[Rung]) -> tuple[list[dict], dict]:
         entry.update(l2_convergence({key[0]: data for key, data in fields.items() if key[2] == scheme}))
         convergence[scheme] = entry
     return rows, convergence
+
+
+def consistency_row(dataset, scene: Scene) -> dict[str, float]:
+    """``residual_<equation>``: the field's developed-region consistency residual."""
+    from pinn.consistency import PRIMARY_FIELDS, field_consistency
+
+    figures = field_consistency(dataset[io.X].values, dataset[io.Z].values,
+                                {name: dataset[name].values for name in PRIMARY_FIELDS}, scene)
+    return {f"residual_{equation}": value for equation, value in figures["developed"].items()}
 
 
 def l2_convergence(fields_by_nx: dict) -> dict:
@@ -193,8 +207,9 @@ def l2_convergence(fields_by_nx: dict) -> dict:
     return {"l2_grids": sorted(fields_by_nx)[-3:], "l2_order": order, "l2_error_finest": error}
 
 
+RESIDUALS = tuple(f"residual_{equation}" for equation in EQUATIONS)
 COLUMNS = ("nx", "nz", "convection", "wall_s", "steps", "sweeps", "l2_u_z", "l2_eps_s", "l2_theta_s",
-           "centre_eps_s_075", "against")
+           "centre_eps_s_075", "against") + RESIDUALS
 
 
 def write_outputs(rows: list[dict], convergence: dict, out: Path, stem: str) -> None:
@@ -215,6 +230,13 @@ def write_outputs(rows: list[dict], convergence: dict, out: Path, stem: str) -> 
         markdown.append(f"| {row['nx']} x {row['nz']} | {row['convection']} | {row['wall_s']:.0f} | {row['steps']} | "
                         f"{row['sweeps']} | {row['l2_u_z']:.2e} | {row['l2_eps_s']:.2e} | {row['l2_theta_s']:.2e} | "
                         f"{row['centre_eps_s_075']:.4f} |")
+    markdown += ["", "How well each rung satisfies the continuous steady equations (`pipeline check --residual`: "
+                     "RMS residual over the RMS of the equation's largest term, developed region, fourth-order "
+                     "differences on the rung's own grid):", "",
+                 "| grid | convection | " + " | ".join(EQUATIONS) + " |", "|---|---|" + "---|" * len(EQUATIONS)]
+    for row in rows:
+        markdown.append(f"| {row['nx']} x {row['nz']} | {row['convection']} | "
+                        + " | ".join(f"{row[name]:.3f}" for name in RESIDUALS) + " |")
     markdown += ["", "Observed order of the centreline eps_s at z = 0.75 m (three finest grids of each scheme) "
                      "and its Richardson estimate on 80 x 560:", "",
                  "| convection | grids (nx) | values | observed order | Richardson estimate |", "|---|---|---|---|---|"]

@@ -88,6 +88,12 @@ def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
     assert set(table) == {"upwind", "van_leer"}
     assert float(table["van_leer"]["l2_eps_s"]) == 0.0
     assert float(table["upwind"]["l2_eps_s"]) > 1e-3
+    # each rung's consistency with the steady equations, as check --residual reads it
+    # (on 20 x 140 the developed region's residuals are several per cent or more)
+    for scheme, row in table.items():
+        residuals = [float(row[f"residual_{equation}"]) for equation in ("mass", "momentum_x", "momentum_z",
+                                                                         "energy")]
+        assert all(0.01 < value < 1.0 for value in residuals), (scheme, residuals)
     assert (tmp_path / "studies" / "cost_cfd_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
     capsys.readouterr()
     assert main(args) == 0
