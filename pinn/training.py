@@ -320,14 +320,16 @@ BUDGETS = {
     # points split, seed 1, 0.00718 -> 0.00588 (-18 %); height split (z = 0.11325 m held
     # out), seed 0, 0.0271 -> 0.0251 (-7 %, inside the ablation's 10 % margin). u_x got
     # worse on both points splits (0.0143 -> 0.0154, 0.0206 -> 0.0230). Better on every
-    # split, beyond the margin on two of three: ``long`` is the candidate for the next
-    # remake of every committed result; the default stays here until that remake, so
-    # that the committed results and this budget agree.
+    # split, beyond the margin on two of three, at twice the training time. The default
+    # stays at 24000 on cost: a study of 60 trainings (strategies x seeds x noise levels)
+    # is about 7 h here at this budget and 14 h at ``long``, which stays the choice for
+    # one accurate run (``--budget long``).
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
-    # Twice the default's steps, for the cost study: what more training buys.
+    # Twice the default's steps: one more accurate run (the held-out reading above), and
+    # the cost study's point for what more training buys.
     "long": Budget("long", RECIPE, iterations=48000, checkpoint_every=1000, monitor_seconds=60.0,
                    compile=True, max_wall_s=2400.0),
 }
