@@ -38,8 +38,8 @@ import numpy as np
 
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene, parse_scene
-from pipeline import cfd_stage, io, stages
 from pinn.residuals import EQUATIONS
+from pipeline import cfd_stage, io, stages
 from pipeline.score import l2_relative_error
 
 DEFAULT_GRIDS = ((20, 140), (40, 280), (80, 560), (160, 1120))

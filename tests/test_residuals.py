@@ -227,7 +227,7 @@ def test_axis_derivatives_are_exact_for_a_quartic_inside_a_uniform_grid():
     assert np.allclose(second[:, 2:-2], 12.0 * x[2:-2] ** 2, rtol=0.0, atol=1e-10)
     # next to the edge the compact stencil: (f2 - 2 f1 + f0) / h^2 by hand at x = 0.1
     assert second[0, 1] == pytest.approx((0.2 ** 4 - 2.0 * 0.1 ** 4) / 0.01, rel=1e-12)
-    # the other axis, unchanged
+    # along the other axis, three points (numpy's second-order differences): a constant
     along_z, _ = axis_derivatives(values, np.array([0.0, 1.0, 2.0]), axis=0)
     assert np.allclose(along_z, 0.0)
 
