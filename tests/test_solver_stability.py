@@ -22,7 +22,10 @@ KNOWN_GAPS = {
                               "whole channel sat at the ceiling with u_z ~ 0 above z = 0.25 m and mass balance "
                               "1.0 (inflow absorbed, nothing out): a jam passed as converged, so not kept. The "
                               "uniform initial plug at 0.6 has no pressure gradient, and the wall's Coulomb "
-                              "stress p_f sin(phi) (2e4 Pa) stops it in ~0.015 s",
+                              "stress p_f sin(phi) (2e4 Pa) stops it in ~0.015 s. Started instead from a loose "
+                              "bed (eps 0.45, below the friction onset) it reached t = 0.999 s, then the inlet "
+                              "cell at the no-slip wall (x = 0.057 m, z = 0.003 m) packed, as dense_inlet's does: "
+                              "the inlet feeds that cell the full flux, which can leave only sideways",
     "stability_gravity_against_fast": "the slow wall layers fall back and compact; with friction the steps "
                                       "shrink to 1e-4 s at t = 1.4 s",
 }
