@@ -88,12 +88,14 @@ def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
     assert set(table) == {"upwind", "van_leer"}
     assert float(table["van_leer"]["l2_eps_s"]) == 0.0
     assert float(table["upwind"]["l2_eps_s"]) > 1e-3
-    # each rung's consistency with the steady equations, as check --residual reads it
-    # (on 20 x 140 the developed region's residuals are several per cent or more)
+    # each rung's consistency with the steady equations, as check --residual reads it:
+    # on 20 x 140 several per cent or more, and the second-order field satisfies the
+    # axial momentum balance better than upwind's (measured 0.059 against 0.110)
     for scheme, row in table.items():
         residuals = [float(row[f"residual_{equation}"]) for equation in ("mass", "momentum_x", "momentum_z",
                                                                          "energy")]
         assert all(0.01 < value < 1.0 for value in residuals), (scheme, residuals)
+    assert float(table["van_leer"]["residual_momentum_z"]) < 0.7 * float(table["upwind"]["residual_momentum_z"])
     assert (tmp_path / "studies" / "cost_cfd_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
     capsys.readouterr()
     assert main(args) == 0
