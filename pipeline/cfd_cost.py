@@ -38,6 +38,7 @@ import numpy as np
 
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene, parse_scene
+from pinn.consistency import PRIMARY_FIELDS, field_consistency
 from pinn.residuals import EQUATIONS
 from pipeline import cfd_stage, io, stages
 from pipeline.score import l2_relative_error
@@ -182,8 +183,6 @@ def tabulate(rungs: list[Rung]) -> tuple[list[dict], dict]:
 
 def consistency_row(dataset, scene: Scene) -> dict[str, float]:
     """``residual_<equation>``: the field's developed-region consistency residual."""
-    from pinn.consistency import PRIMARY_FIELDS, field_consistency
-
     figures = field_consistency(dataset[io.X].values, dataset[io.Z].values,
                                 {name: dataset[name].values for name in PRIMARY_FIELDS}, scene)
     return {f"residual_{equation}": value for equation, value in figures["developed"].items()}

@@ -92,8 +92,7 @@ def test_a_real_one_grid_ladder_runs_tabulates_and_then_skips(tmp_path, capsys):
     # on 20 x 140 several per cent or more, and the second-order field satisfies the
     # axial momentum balance better than upwind's (measured 0.059 against 0.110)
     for scheme, row in table.items():
-        residuals = [float(row[f"residual_{equation}"]) for equation in ("mass", "momentum_x", "momentum_z",
-                                                                         "energy")]
+        residuals = [float(row[name]) for name in cfd_cost.RESIDUALS]
         assert all(0.01 < value < 1.0 for value in residuals), (scheme, residuals)
     assert float(table["van_leer"]["residual_momentum_z"]) < 0.7 * float(table["upwind"]["residual_momentum_z"])
     assert (tmp_path / "studies" / "cost_cfd_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")

@@ -214,6 +214,13 @@ def test_finite_difference_residuals_converge_at_second_order_on_a_stretched_gri
     for equation in EQUATIONS:
         order = np.log2(errors[0][equation] / errors[1][equation])
         assert 1.8 < order < 2.3, f"{equation}: observed order {order:.2f}"
+    # the stretched axis is not given the uniform five-point stencils: second-order
+    # differences are exact for a quadratic on any grid, edges included (f' = 2x, f'' = 2),
+    # which the five-point ones with a mean step would not be
+    x = stretched(0.0, 1.0, 11)
+    first, second = axis_derivatives(x ** 2, x, axis=0)
+    assert np.allclose(first, 2.0 * x, rtol=0.0, atol=1e-9)
+    assert np.allclose(second, 2.0, rtol=0.0, atol=1e-7)
 
 
 def test_axis_derivatives_are_exact_for_a_quartic_inside_a_uniform_grid():
