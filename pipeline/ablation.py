@@ -32,13 +32,12 @@ import dataclasses
 import json
 import os
 import re
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import io, stages, validation
+from pipeline import io, report, stages, validation
 
 #: Relative change of the held-out geometric mean beyond which a row is called a change
 #: (one seed: the seed-to-seed spread is not measured here, so smaller changes are not read).
@@ -118,22 +117,11 @@ def verdicts(rows: list[dict]) -> None:
         row["verdict"] = f"{word} ({100 * change:+.0f} %)"
 
 
-#: What ``_commit`` checks for uncommitted changes.
-CODE_PATHS = ("cfd", "pinn", "pipeline", "pyproject.toml")
-
-
 def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout.strip()
-        # the code only: the tables this run writes, and other runs' results beside it,
-        # are not a change of the code that made the rows
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", *CODE_PATHS], cwd=root,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+    head, changed = report.code_state()
+    if head is None:
         return "unknown"
-    return head + (" with uncommitted changes" if dirty else "")
+    return head + (" with uncommitted changes" if changed else "")
 
 
 def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,

@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--engines", help="cost (PINN): residual engines, e.g. jets-compiled "
                                          "(default: autograd,jets,jets-compiled)")
     study.add_argument("--tabulate-only", action="store_true",
-                       help="with --cfd: tabulate the rungs already run, run none")
+                       help="with --cfd: tabulate the rungs already run; sparsity: the cases already "
+                            "scored and up to date, naming the rest; run none")
     reference(study)
     training(study)
 

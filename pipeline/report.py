@@ -51,24 +51,34 @@ def _attributes(path: Path) -> dict:
         return {name: handle.getncattr(name) for name in handle.ncattrs()}
 
 
-def _commit() -> str:
+#: The project's code: what a result's provenance calls uncommitted changes when changed.
+CODE_PATHS = ("cfd", "pinn", "pipeline", "pyproject.toml")
+
+
+def code_state() -> tuple[str | None, list[str]]:
     """The commit of the code that is running (not of the current directory: an
-    editable install runs its own tree), and whether that code differs from it."""
+    editable install runs its own tree) and its files changed since; (None, []) outside
+    a git checkout. The results that a run writes beside the code are not changes."""
     root = Path(__file__).resolve().parent.parent
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=5, cwd=root).stdout.strip()
-        changed = subprocess.run(["git", "status", "--porcelain", "--", "cfd", "pinn", "pipeline"],
-                                 capture_output=True, text=True, timeout=5, cwd=root).stdout.split("\n")
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=5).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--", *CODE_PATHS], cwd=root,
+                                capture_output=True, text=True, timeout=5).stdout
     except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
+        return None, []
     if not head:
+        return None, []
+    return head, sorted(line[3:] for line in status.splitlines() if line.strip())
+
+
+def code_commit() -> str:
+    """:func:`code_state` in words, for a report or a study table: the commit, and the
+    files changed since if any. It names the commit, never a path of the machine."""
+    head, changed = code_state()
+    if head is None:
         return "unknown (not a git checkout)"
-    # a report names the commit, never a path of the machine that made it
-    dirty = sorted(line[3:] for line in changed if line.strip() and line[3:].endswith(".py"))
-    if dirty:
-        return f"{head}, with uncommitted changes in {', '.join(dirty)}"
-    return head
+    return f"{head}, with uncommitted changes in {', '.join(changed)}" if changed else head
 
 
 def _seconds(value) -> str:
@@ -217,7 +227,7 @@ def render_report(case, members: list) -> str:
         f"# Reconstruction report: `{case.name}`",
         "",
         f"Generated {io.now_utc()} by `pipeline run report` (granular-pinn {io.project_version()}, "
-        f"commit {_commit()}). The CFD reference is the truth; the PINN saw only the probes and the "
+        f"commit {code_commit()}). The CFD reference is the truth; the PINN saw only the probes and the "
         f"physics (no boundary conditions). L2 relative error = sqrt(mean((y_hat - y)^2)) / "
         f"sqrt(mean(y^2)) (SPEC section 5); derived quantities come from the shared closures. "
         f"The paper's figures are for its own reference, so they are a bar to meet, not numbers "

@@ -413,6 +413,26 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
     return True
 
 
+def _score_key(case: Case, siblings: dict[int, Case]) -> str:
+    # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record;
+    # layout 3: and, for a seed-0 run with other seeds beside it, their spread
+    return io.settings_sha256(stage="score", layout=3, reference=io.file_sha256(case.reference_path),
+                              reconstruction=io.file_sha256(case.reconstruction_path),
+                              seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()})
+
+
+def is_scored(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0) -> bool:
+    """True when the case's ``scores.json`` scores its current reconstruction, and its
+    ``run.json`` remembers that training as verified against the inputs, settings and
+    code it has now (the cheap half of the up-to-date test, :func:`_verified`: no check
+    runs, nothing is written). What ``pipeline study sparsity --tabulate-only`` trusts."""
+    if not (case.scores_path.is_file() and case.reconstruction_path.is_file() and case.reference_path.is_file()):
+        return False
+    if _read_log(case).get("verified", {}).get("train") != _train_memo(case, budget, device, seed):
+        return False
+    return _recorded_key(case.scores_path) == _score_key(case, seed_siblings(case))
+
+
 def stage_score(case: Case) -> bool:
     """``scores.json`` (SPEC sections 5 and 7)."""
     from pipeline.figures import read_history
@@ -420,12 +440,8 @@ def stage_score(case: Case) -> bool:
 
     _require(case.reference_path, "cfd")
     _require(case.reconstruction_path, "train")
-    # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record;
-    # layout 3: and, for a seed-0 run with other seeds beside it, their spread
     siblings = seed_siblings(case)
-    key = io.settings_sha256(stage="score", layout=3, reference=io.file_sha256(case.reference_path),
-                             reconstruction=io.file_sha256(case.reconstruction_path),
-                             seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()})
+    key = _score_key(case, siblings)
     if _recorded_key(case.scores_path) == key:
         say(f"score     up to date   {case.scores_path}")
         return False

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from cfd.errors import BadInput
-from pipeline import io, stages
+from pipeline import io, report, stages
 from pipeline.sample import STRATEGIES
 from pipeline.score import spread
 
@@ -141,6 +141,11 @@ def parse_noise(text: str | None) -> list[float]:
 
 
 def sparsity(args: argparse.Namespace) -> int:
+    """Run (or with ``--tabulate-only`` only read) every strategy x seed x noise case,
+    then the table, the CSV and the figure. ``--tabulate-only`` tabulates the cases that
+    are scored and up to date (:func:`pipeline.stages.is_scored`) and names the rest, so a
+    long study can be read while it runs: medians then are over the seeds that exist,
+    and the table says how many."""
     case = stages.case_from_args(args)
     count = int(getattr(args, "seeds", 1))
     if count < 1:
@@ -148,52 +153,100 @@ def sparsity(args: argparse.Namespace) -> int:
     seeds = list(range(count))
     noises = parse_noise(getattr(args, "noise_levels", None))
     cases = [(probes, seed, noise) for noise in noises for probes in STRATEGIES for seed in seeds]
-    run_cases(args, case, cases)
+    tabulate_only = getattr(args, "tabulate_only", False)
+    if tabulate_only:
+        present = [(probes, seed, noise) for probes, seed, noise in cases
+                   if stages.is_scored(case.with_probes(probes).with_variant(seed, noise), args.budget,
+                                       args.device, seed)]
+        if not present:
+            raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
+                           f"under {case.case_dir}; run the study without --tabulate-only")
+    else:
+        run_cases(args, case, cases)
+        present = cases
     runs = {}
-    for probes, seed, noise in cases:
+    for probes, seed, noise in present:
         member = case.with_probes(probes).with_variant(seed, noise)
         scores = json.loads(member.scores_path.read_text())
         points = io.open_dataset(member.probes_path).sizes[io.PROBE]
         runs[(probes, seed, noise)] = (points, {
             "full field": scores["full_field"],
-            "analysis heights (mean)": {n: _mean_over_heights(scores, n) for n in SHOWN}})
+            "analysis heights (mean)": {n: _mean_over_heights(scores, n) for n in SHOWN}},
+            (scores.get("iterations"), scores.get("wall_s")))
     out = _studies_dir(case)
     stem = f"sparsity_{case.name}"
-    rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN)]
-    for (probes, seed, noise), (points, regions) in runs.items():
+    missing = write_sparsity_outputs(case, args.budget, seeds, noises, runs, out, stem)
+    if not tabulate_only:
+        stages.stage_report(case)
+    stages.say(f"study     wrote        {out / stem}.md, .csv, .png"
+               + (f" ({len(missing)} of {len(cases)} cases not run yet)" if missing else ""))
+    return 0
+
+
+def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noises: list[float],
+                           runs: dict, out: Path, stem: str) -> list[str]:
+    """``<stem>.csv`` (a row per run and region), ``.md`` (median and min-max over the
+    seeds of each strategy and noise level, and the cases not run) and ``.png`` from
+    ``runs``: (strategy, seed, noise) -> (probe points, {region: {quantity: L2}},
+    (training steps, training wall s)), over the cases that have run; returns the names
+    of those that have not. A run that trained fewer than the budget's steps (its
+    wall-time guard stops a run early on a slower or loaded machine) is named under the
+    table: its error is not the budget's."""
+    from pinn.training import BUDGETS
+
+    rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN) + ",iterations,train_wall_s"]
+    for (probes, seed, noise), (points, regions, (steps, wall_s)) in runs.items():
         for region, values in regions.items():
             rows.append(f"{probes},{points},{noise:g},{seed},{region}," + ",".join(
-                "" if values[n] is None else f"{values[n]:.6e}" for n in SHOWN))
-    markdown = [f"# Sparsity study: `{case.name}`, budget `{args.budget}`", "",
+                "" if values[n] is None else f"{values[n]:.6e}" for n in SHOWN)
+                + f",{'' if steps is None else steps},{'' if wall_s is None else f'{wall_s:.1f}'}")
+    markdown = [f"# Sparsity study: `{case.name}`, budget `{budget}`", "",
                 f"L2 relative error (SPEC section 5), full field and mean over the four analysis heights: "
-                f"median over {len(seeds)} seed(s) (0 .. {len(seeds) - 1}), [min, max] when more than one. "
-                f"Noise is relative Gaussian noise on every probe value. Made by `pipeline study sparsity`.", "",
-                "| strategy | noise | region | " + " | ".join(f"`{n}`" for n in SHOWN) + " |",
-                "|---|---|---|" + "---|" * len(SHOWN)]
+                f"median over the seeds that have run (column `seeds`; of {len(seeds)}: 0 .. {len(seeds) - 1}), "
+                f"[min, max] when more than one. "
+                f"Noise is relative Gaussian noise on every probe value. Made by `pipeline study sparsity` "
+                f"(code {report.code_commit()}); each run's directory is `<results>/{case.name}/<strategy>"
+                f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained.", "",
+                "| strategy | noise | seeds | region | " + " | ".join(f"`{n}`" for n in SHOWN) + " |",
+                "|---|---|---|---|" + "---|" * len(SHOWN)]
     summary = {}
     for noise in noises:
         for probes in STRATEGIES:
-            points = runs[(probes, seeds[0], noise)][0]
+            done = [seed for seed in seeds if (probes, seed, noise) in runs]
+            label = f"`{probes}` ({runs[(probes, done[0], noise)][0]} points)" if done else f"`{probes}`"
             for region in ("full field", "analysis heights (mean)"):
                 cells = []
                 for name in SHOWN:
-                    median, low, high = spread([runs[(probes, seed, noise)][1][region][name] for seed in seeds])
+                    median, low, high = spread([runs[(probes, seed, noise)][1][region][name] for seed in done])
                     summary[(probes, noise, region, name)] = (median, low, high)
                     if median is None:
-                        cells.append("n/a")
-                    elif len(seeds) > 1:
+                        cells.append("not run" if not done else "n/a")
+                    elif len(done) > 1:
                         cells.append(f"{median:.2e} [{low:.1e}, {high:.1e}]")
                     else:
                         cells.append(f"{median:.2e}")
-                markdown.append(f"| `{probes}` ({points} points) | {noise:g} | {region} | " + " | ".join(cells) + " |")
+                markdown.append(f"| {label} | {noise:g} | {len(done)} of {len(seeds)} | {region} | "
+                                + " | ".join(cells) + " |")
+    missing = [f"`{probes}{stages.variant_name(seed, noise)}`" for noise in noises for probes in STRATEGIES
+               for seed in seeds if (probes, seed, noise) not in runs]
+    planned = BUDGETS[budget].iterations if budget in BUDGETS else None
+    short = [f"`{probes}{stages.variant_name(seed, noise)}` ({steps} steps)"
+             for (probes, seed, noise), (_, _, (steps, _)) in runs.items()
+             if planned is not None and steps is not None and steps < planned]
+    if short:
+        markdown += ["", f"Trained fewer than the budget's {planned} steps ({len(short)} of {len(runs)}; the "
+                     f"budget's wall-time guard stops a run early on a slower or loaded machine, so these errors "
+                     f"are not the budget's): " + ", ".join(short) + "."]
+    if missing:
+        markdown += ["", f"Not run yet ({len(missing)} of {len(missing) + len(runs)}; tabulated with `--tabulate-only`): "
+                     + ", ".join(missing) + "."]
     io.write_bytes_atomic(("\n".join(rows) + "\n").encode(), out / f"{stem}.csv")
     io.write_bytes_atomic(("\n".join(markdown) + f"\n\n![L2 by strategy]({stem}.png)\n").encode(),
                           out / f"{stem}.md")
+    over = f"{len(seeds)} seed(s)" if not missing else f"the seeds run so far of {len(seeds)}"
     _sparsity_plot(summary, noises, out / f"{stem}.png",
-                   f"{case.name}, budget {args.budget}, median and min-max over {len(seeds)} seed(s)")
-    stages.stage_report(case)
-    stages.say(f"study     wrote        {out / stem}.md, .csv, .png")
-    return 0
+                   f"{case.name}, budget {budget}, median and min-max over {over}")
+    return missing
 
 
 def _sparsity_plot(summary: dict, noises: list[float], path: Path, title: str) -> None:
@@ -361,5 +414,8 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "cfd", False):
         raise BadInput("pipeline study: --cfd goes with the cost study")
     if args.kind == "cost":
+        if getattr(args, "tabulate_only", False):
+            raise BadInput("pipeline study cost: --tabulate-only goes with --cfd (the PINN cost study "
+                           "skips every run that is up to date, so a second call only tabulates)")
         return cost(args)
     raise BadInput(f"pipeline study: unknown study {args.kind!r}")

@@ -5,6 +5,7 @@ external reference on another grid runs end to end. The CFD and training stages 
 fakes here (tests/_synthetic_fields.py), the rest is the real pipeline."""
 
 import json
+import subprocess
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from _synthetic_fields import FakeStages, mfix_style, synthetic_reference
 from cfd.scene import load_scene
 from pipeline import figures, io, stages
 from pipeline.cli import main
+from pipeline.report import code_commit, code_state
 
 TINY = ["--scene", "pipe_tiny"]
 
@@ -289,10 +291,44 @@ def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_
     csv = (studies / "sparsity_pipe_tiny.csv").read_text().splitlines()
     assert len(csv) == 1 + 2 * 5 and csv[0].startswith("strategy,points,noise,seed,region,u_x,u_z")
     assert (studies / "sparsity_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
-    assert "`random640` (640 points)" in (studies / "sparsity_pipe_tiny.md").read_text()
+    table = (studies / "sparsity_pipe_tiny.md").read_text()
+    assert "`random640` (640 points)" in table
+    # the table names the code that made it, never a path of this machine
+    assert f"(code {code_commit()})" in table and str(tmp_path) not in table
     assert fakes.train_calls == 5 and fakes.cfd_calls == 1
-    report = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
-    assert "## `heights2`" in report and "## `random640`" in report
+    text = (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert "## `heights2`" in text and "## `random640`" in text
+
+
+def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tmp_path, fakes, fast_figures,
+                                                                             capsys):
+    """A long study can be read while it runs: --tabulate-only trains nothing, tabulates
+    the cases that are scored and up to date (a stale one counts as not run) and names
+    the rest; with nothing scored it refuses in one line."""
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["study", "sparsity", *TINY, *out, "--tabulate-only"]) == 2
+    assert "none of the 5 cases is scored" in capsys.readouterr().err
+    assert main(["study", "sparsity", *TINY, *out]) == 0
+    report = tmp_path / "results" / "pipe_tiny" / "report.md"
+    before = report.read_text()
+    stale = tmp_path / "results" / "pipe_tiny" / "heights4" / "probes.nc"
+    stale.write_bytes(stale.read_bytes() + b" ")  # its training no longer matches its probes
+    calls = fakes.train_calls
+    assert main(["study", "sparsity", *TINY, *out, "--seeds", "2", "--tabulate-only"]) == 0
+    assert fakes.train_calls == calls and report.read_text() == before
+    studies = tmp_path / "results" / "studies"
+    csv = (studies / "sparsity_pipe_tiny.csv").read_text().splitlines()
+    assert len(csv) == 1 + 2 * 4 and not any(row.startswith("heights4,") for row in csv)
+    table = (studies / "sparsity_pipe_tiny.md").read_text()
+    assert "| `heights8` (160 points) | 0 | 1 of 2 | full field |" in table
+    assert "| `heights4` | 0 | 0 of 2 | full field | not run |" in table
+    assert "Not run yet (6 of 10" in table and "`heights4`, `heights4_seed1`" in table
+    assert "6 of 10 cases not run yet" in capsys.readouterr().out
+    # the fake trainings record 10 steps of the default budget's 24000: named, with their steps
+    assert csv[0].endswith(",iterations,train_wall_s") and csv[1].split(",")[-2:] == ["10", "1.5"]
+    assert "Trained fewer than the budget's 24000 steps (4 of 4;" in table and "`heights8` (10 steps)" in table
+    assert main(["study", "cost", *TINY, *out, "--tabulate-only"]) == 2
+    assert "--tabulate-only goes with --cfd" in capsys.readouterr().err
 
 
 def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, capsys):
@@ -438,3 +474,23 @@ def test_run_all_real_cfd_and_training_on_pipe_tiny(tmp_path, capsys):
     started = time.perf_counter()
     assert main(["run", "all", *out]) == 0
     assert "nothing to do" in capsys.readouterr().out and time.perf_counter() - started < 5.0
+
+
+def test_code_commit_names_the_running_codes_commit(monkeypatch):
+    """Reports and study tables carry the commit of the code that made them (and the
+    code files changed since); outside a git checkout they say so instead of failing."""
+    import subprocess
+    root = Path(stages.__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                          text=True).stdout.strip()
+    state, changed = code_state()
+    assert state == head and all(path.split("/")[0] in ("cfd", "pinn", "pipeline", "pyproject.toml")
+                                 for path in changed)
+    assert code_commit().startswith(head)
+
+    def no_git(*_, **__):
+        raise FileNotFoundError("git")
+    monkeypatch.setattr(subprocess, "run", no_git)
+    assert code_state() == (None, []) and code_commit() == "unknown (not a git checkout)"
