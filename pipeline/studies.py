@@ -42,6 +42,11 @@ def _studies_dir(case: stages.Case) -> Path:
     return case.results / "studies"
 
 
+def _run_name(probes: str, seed: int, noise: float) -> str:
+    """A case's run-directory name: ``<probes>[_noise<r>][_seed<s>]``."""
+    return probes + stages.variant_name(seed, noise)
+
+
 def run_one(args: argparse.Namespace, probes: str, seed: int = 0, noise: float = 0.0) -> str:
     """One case's stages (in a dask worker or here); returns its run directory's name."""
     case = stages.case_from_args(args).with_probes(probes).with_variant(seed, noise)
@@ -85,7 +90,7 @@ def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
     or on a dask scheduler."""
     stages.stage_reference(case, resume=True, progress=False)  # once, before any worker reads it
-    _run_tasks(args, run_one, cases, label=lambda item: f"{item[0]}{stages.variant_name(item[1], item[2])}",
+    _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item),
                unpack=True)
 
 
@@ -227,11 +232,10 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
                         cells.append(f"{median:.2e}")
                 markdown.append(f"| {label} | {noise:g} | {len(done)} of {len(seeds)} | {region} | "
                                 + " | ".join(cells) + " |")
-    missing = [f"`{probes}{stages.variant_name(seed, noise)}`" for noise in noises for probes in STRATEGIES
+    missing = [f"`{_run_name(probes, seed, noise)}`" for noise in noises for probes in STRATEGIES
                for seed in seeds if (probes, seed, noise) not in runs]
     planned = BUDGETS[budget].iterations if budget in BUDGETS else None
-    short = [f"`{probes}{stages.variant_name(seed, noise)}` ({steps} steps)"
-             for (probes, seed, noise), (_, _, (steps, _)) in runs.items()
+    short = [f"`{_run_name(*key)}` ({steps} steps)" for key, (_, _, (steps, _)) in runs.items()
              if planned is not None and steps is not None and steps < planned]
     if short:
         markdown += ["", f"Trained fewer than the budget's {planned} steps ({len(short)} of {len(runs)}; the "
