@@ -36,6 +36,8 @@ from pipeline.score import spread
 
 #: Quantities the study tables show, in order.
 SHOWN = io.SCORED
+#: The paper's headline quantities: the noise summary and the cost study show these.
+HEADLINE = ("u_z", "eps_s", "theta_s")
 
 
 def _studies_dir(case: stages.Case) -> Path:
@@ -90,29 +92,58 @@ def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
     or on a dask scheduler."""
     stages.stage_reference(case, resume=True, progress=False)  # once, before any worker reads it
-    _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item),
-               unpack=True)
+    _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item), unpack=True,
+               outcome=lambda item: trained_steps(case.with_probes(item[0]).with_variant(*item[1:]),
+                                                  args.budget))
 
 
-def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False) -> None:
+def trained_steps(case: stages.Case, budget: str) -> str:
+    """What a finished case's training did, for the study's log: its steps and wall
+    time, and a warning when the budget's wall-time guard stopped it short of the
+    budget's steps (a slower or loaded machine): the table names such a run too, but a
+    study of many hours should say so when it happens, not at its end."""
+    from pinn.training import BUDGETS
+
+    scores = json.loads(case.scores_path.read_text())
+    steps, wall_s = scores.get("iterations"), scores.get("wall_s")
+    if steps is None or wall_s is None:
+        return ""
+    text = f" ({steps} steps, {wall_s:.0f} s of training)"
+    planned = BUDGETS.get(budget)
+    if planned is None or steps >= planned.iterations:
+        return text
+    guarded = planned.max_wall_s is not None and wall_s >= planned.max_wall_s
+    why = f"the budget's {planned.max_wall_s:g} s guard stopped it" if guarded else "it stopped"
+    return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
+                   f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine")
+
+
+def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False,
+               outcome=None) -> None:
     """``function(args, item)`` (``function(args, *item)`` with ``unpack``) for every
     item: here in turn, or as one dask task each on a LocalCluster (``--workers``) or a
-    scheduler (``--scheduler``)."""
+    scheduler (``--scheduler``). A line says when each item is done, with
+    ``outcome(item)`` after its label when given."""
     def call(item):
         return (args, *item) if unpack else (args, item)
+
+    def done(item) -> None:
+        stages.say(f"study     done         {label(item)}{outcome(item) if outcome else ''}")
 
     client, cluster = cluster_client(args)
     if client is None:
         for item in items:
             stages.say(f"study     ---          {label(item)}")
             function(*call(item))
+            done(item)
         return
     try:
         stages.say(f"study     dask         {len(items)} cases on {client.scheduler.address}; "
                    f"dashboard {client.dashboard_link}")
-        futures = [client.submit(function, *call(item), pure=False) for item in items]
-        for future in _dask().as_completed(futures):
-            stages.say(f"study     done         {future.result()}")
+        pending = {client.submit(function, *call(item), pure=False): item for item in items}
+        for future in _dask().as_completed(pending):
+            future.result()
+            done(pending[future])
     finally:
         client.close()
         if cluster is not None:
@@ -211,13 +242,14 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
                 f"[min, max] when more than one. "
                 f"Noise is relative Gaussian noise on every probe value. Made by `pipeline study sparsity` "
                 f"(code {report.code_commit()}); each run's directory is `<results>/{case.name}/<strategy>"
-                f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained.", "",
-                "| strategy | noise | seeds | region | " + " | ".join(f"`{n}`" for n in SHOWN) + " |",
-                "|---|---|---|---|" + "---|" * len(SHOWN)]
-    summary = {}
+                f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained.", ""]
+    table = ["| strategy | noise | seeds | region | " + " | ".join(f"`{n}`" for n in SHOWN) + " |",
+             "|---|---|---|---|" + "---|" * len(SHOWN)]
+    summary, counts = {}, {}
     for noise in noises:
         for probes in STRATEGIES:
             done = [seed for seed in seeds if (probes, seed, noise) in runs]
+            counts[(probes, noise)] = len(done)
             label = f"`{probes}` ({runs[(probes, done[0], noise)][0]} points)" if done else f"`{probes}`"
             for region in ("full field", "analysis heights (mean)"):
                 cells = []
@@ -230,8 +262,9 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
                         cells.append(f"{median:.2e} [{low:.1e}, {high:.1e}]")
                     else:
                         cells.append(f"{median:.2e}")
-                markdown.append(f"| {label} | {noise:g} | {len(done)} of {len(seeds)} | {region} | "
-                                + " | ".join(cells) + " |")
+                table.append(f"| {label} | {noise:g} | {len(done)} of {len(seeds)} | {region} | "
+                             + " | ".join(cells) + " |")
+    markdown += _noise_summary(summary, counts, noises, len(seeds)) + table
     missing = [f"`{_run_name(probes, seed, noise)}`" for noise in noises for probes in STRATEGIES
                for seed in seeds if (probes, seed, noise) not in runs]
     planned = BUDGETS[budget].iterations if budget in BUDGETS else None
@@ -253,27 +286,79 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     return missing
 
 
+def _noise_summary(summary: dict, counts: dict, noises: list[float], seeds: int) -> list[str]:
+    """The table a reader looks at first: full-field L2 of u_z / eps_s / theta_s (median
+    over the seeds), a row per strategy and a column per noise level, so how the error
+    grows with sparsity (down) and with noise (across) reads at a glance."""
+    lines = ["Full-field L2 of " + " / ".join(f"`{n}`" for n in HEADLINE) + f", median over the seeds "
+             f"(of {seeds} unless the cell says fewer):", "",
+             "| strategy | " + " | ".join(f"noise {noise:g}" for noise in noises) + " |",
+             "|---|" + "---|" * len(noises)]
+    for probes in STRATEGIES:
+        cells = []
+        for noise in noises:
+            medians = [summary[(probes, noise, "full field", n)][0] for n in HEADLINE]
+            done = counts[(probes, noise)]
+            if not done:
+                cells.append("not run")
+                continue
+            cells.append(" / ".join("n/a" if m is None else f"{m:.2e}" for m in medians)
+                         + ("" if done == seeds else f" ({done} of {seeds} seeds)"))
+        lines.append(f"| `{probes}` | " + " | ".join(cells) + " |")
+    return lines + ["", "Every quantity, full field and mean over the analysis heights, median [min, max]:", ""]
+
+
+def _medians_and_extent(triples) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Medians and the (below, above) error-bar lengths of (median, min, max) triples,
+    NaN where a case has not run (matplotlib leaves those out)."""
+    median = np.array([np.nan if m is None else m for m, _, _ in triples])
+    low = np.array([np.nan if m is None else m - lo for m, lo, _ in triples])
+    high = np.array([np.nan if m is None else hi - m for m, _, hi in triples])
+    return median, [low, high]
+
+
 def _sparsity_plot(summary: dict, noises: list[float], path: Path, title: str) -> None:
+    """With more than one noise level, a first row of u_z, eps_s, theta_s against the
+    noise level (a line per strategy, median and min-max over the seeds); then a bar
+    panel per noise level of every quantity, all on one error axis so that panels compare."""
     from pipeline import figures
 
     plt = figures.plt
-    figure, axes = plt.subplots(len(noises), 1, figsize=(9, 3.6 * len(noises)), constrained_layout=True,
-                                squeeze=False)
-    width = 0.8 / len(STRATEGIES)
+    trend = len(noises) > 1
+    figure = plt.figure(figsize=(9, 3.6 * (len(noises) + trend)), constrained_layout=True)
+    grid = figure.add_gridspec(len(noises) + trend, len(HEADLINE))
     colours = plt.cm.viridis(np.linspace(0.0, 0.9, len(STRATEGIES)))
-    for ax, noise in zip(axes[:, 0], noises):
+    if trend:
+        positions = np.arange(len(noises))
+        for column, name in enumerate(HEADLINE):
+            ax = figure.add_subplot(grid[0, column])
+            for index, (probes, colour) in enumerate(zip(STRATEGIES, colours)):
+                median, extent = _medians_and_extent([summary[(probes, noise, "full field", name)]
+                                                      for noise in noises])
+                shift = (index - (len(STRATEGIES) - 1) / 2) * 0.06
+                ax.errorbar(positions + shift, median, yerr=extent, color=colour, marker="o", ms=4,
+                            capsize=2, lw=1.2, elinewidth=0.8, label=probes)
+            ax.set_yscale("log")
+            ax.set_xticks(positions, [f"{100 * noise:g} %" for noise in noises])
+            ax.set_xlabel("probe noise")
+            ax.set_title(f"{figures.LABELS[name]}: full-field $L_2$", fontsize=10)
+            ax.grid(which="both", alpha=0.3)
+            if column == 0:
+                ax.set_ylabel(r"$L_2$ relative error")
+                ax.legend(fontsize=7, loc="upper left")
+    width = 0.8 / len(STRATEGIES)
+    first = figure.add_subplot(grid[trend, :])
+    axes = [first] + [figure.add_subplot(grid[row + trend, :], sharey=first) for row in range(1, len(noises))]
+    for ax, noise in zip(axes, noises):
         for index, (probes, colour) in enumerate(zip(STRATEGIES, colours)):
-            triples = [summary[(probes, noise, "full field", n)] for n in SHOWN]
-            median = np.array([np.nan if m is None else m for m, _, _ in triples])
-            low = np.array([np.nan if m is None else m - lo for m, lo, _ in triples])
-            high = np.array([np.nan if m is None else hi - m for m, _, hi in triples])
+            median, extent = _medians_and_extent([summary[(probes, noise, "full field", n)] for n in SHOWN])
             ax.bar(np.arange(len(SHOWN)) + (index - (len(STRATEGIES) - 1) / 2) * width, median, width=width,
-                   color=colour, label=probes, yerr=[low, high], capsize=2, error_kw={"elinewidth": 0.8})
+                   color=colour, label=probes, yerr=extent, capsize=2, error_kw={"elinewidth": 0.8})
         ax.set_yscale("log")
         ax.set_xticks(range(len(SHOWN)), [figures.LABELS[n] for n in SHOWN])
         ax.set_ylabel(r"full-field $L_2$ relative error")
         ax.set_title(f"Sparsity study: {title}; probe noise {noise:g}", fontsize=10)
-        ax.legend(fontsize=8, ncol=3)
+        ax.legend(fontsize=8, ncol=3, loc="upper left")
         ax.grid(axis="y", which="both", alpha=0.3)
     figures._save(figure, path)
 
@@ -345,14 +430,13 @@ def cost_points(model_path: Path) -> dict[str, np.ndarray]:
 
     history = read_history(model_path)
     points = {"step": history.get("monitor_step"), "wall_s": history.get("monitor_wall_s"),
-              **{name: history.get(f"l2_{name}") for name in COST_QUANTITIES}}
+              **{name: history.get(f"l2_{name}") for name in HEADLINE}}
     if any(values is None for values in points.values()):
         raise BadInput(f"{model_path}: no full-field L2 record in its history (a model.h5 from before it "
                        f"was kept); retrain it")
     return {key: np.asarray(values, dtype=float) for key, values in points.items()}
 
 
-COST_QUANTITIES = ("u_z", "eps_s", "theta_s")
 
 
 def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
@@ -360,7 +444,7 @@ def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
     from pipeline import figures
     from pipeline.score import PAPER_FULL_FIELD
 
-    rows = ["budget,engine,step,wall_s," + ",".join(f"l2_{name}" for name in COST_QUANTITIES) + ",final"]
+    rows = ["budget,engine,step,wall_s," + ",".join(f"l2_{name}" for name in HEADLINE) + ",final"]
     paper = PAPER_FULL_FIELD.get(COST_PROBES, {})
     markdown = [f"# What the PINN's accuracy costs: `{stem}`", "",
                 f"Scene `{case.name}`, `{COST_PROBES}` probes, seed 0, on this project's machine "
@@ -381,18 +465,18 @@ def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
         last = len(points["step"]) - 1
         for index in range(len(points["step"])):
             rows.append(f"{name},{engine},{int(points['step'][index])},{points['wall_s'][index]:.3f},"
-                        + ",".join(f"{points[q][index]:.6e}" for q in COST_QUANTITIES) + f",{int(index == last)}")
+                        + ",".join(f"{points[q][index]:.6e}" for q in HEADLINE) + f",{int(index == last)}")
         steps, wall = int(points["step"][last]), float(points["wall_s"][last])
         planned = BUDGETS[budget].iterations
         per = 1e3 * wall / steps if steps else float("nan")
         markdown.append(f"| `{name}` | `{engine}` | {steps} of {planned} | {wall:.0f} | {per:.1f} | "
-                        + " | ".join(f"{points[q][last]:.2e}" for q in COST_QUANTITIES) + " |")
+                        + " | ".join(f"{points[q][last]:.2e}" for q in HEADLINE) + " |")
         keep = points["wall_s"] > 0.0
-        for ax, quantity in zip(axes, COST_QUANTITIES):
+        for ax, quantity in zip(axes, HEADLINE):
             ax.plot(points["wall_s"][keep], points[quantity][keep], color=colours.get(engine),
                     ls=styles.get(name, "-"), marker=".", ms=3, lw=1.2, label=f"{name}, {engine}")
             ax.plot(points["wall_s"][last], points[quantity][last], color=colours.get(engine), marker="o")
-    for ax, quantity in zip(axes, COST_QUANTITIES):
+    for ax, quantity in zip(axes, HEADLINE):
         if quantity in paper:
             ax.axhline(paper[quantity], color="grey", lw=0.8, ls="-.", label="paper")
         ax.set_xscale("log")

@@ -46,7 +46,7 @@ def test_a_local_cluster_gives_the_sequential_scores(tmp_path, forked_workers, c
     assert main([*common, "--out", str(tmp_path / "here")]) == 0
     assert main([*common, "--out", str(tmp_path / "cluster"), "--workers", "2"]) == 0
     out = capsys.readouterr().out
-    assert "dashboard http" in out and out.count("study     done") == 10
+    assert "dashboard http" in out and out.count("study     done") == 2 * 10  # here, then on the cluster
     here, cluster = _scores(tmp_path / "here"), _scores(tmp_path / "cluster")
     assert set(here) == {f"{p}{suffix}" for p in ("heights8", "heights6", "heights4", "heights2", "random640")
                          for suffix in ("", "_noise0.05")}

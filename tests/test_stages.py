@@ -300,6 +300,40 @@ def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_
     assert "## `heights2`" in text and "## `random640`" in text
 
 
+def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noise(tmp_path):
+    """The study's first table: a row per strategy, a column per noise level, the median
+    of u_z / eps_s / theta_s over the seeds that ran, a partial cell saying how many."""
+    from pipeline.studies import SHOWN, STRATEGIES, write_sparsity_outputs
+
+    def run(level):
+        values = {name: level for name in SHOWN}
+        return 640, {"full field": values, "analysis heights (mean)": values}, (24000, 600.0)
+
+    runs = {("heights8", seed, 0.0): run(level) for seed, level in enumerate((1e-2, 3e-2, 2e-2))}
+    runs[("heights8", 0, 0.05)] = run(4e-2)
+    case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights8")
+    missing = write_sparsity_outputs(case, "default", [0, 1, 2], [0.0, 0.05], runs, tmp_path, "sparsity")
+    table = (tmp_path / "sparsity.md").read_text()
+    assert "| strategy | noise 0 | noise 0.05 |" in table
+    assert "| `heights8` | 2.00e-02 / 2.00e-02 / 2.00e-02 | 4.00e-02 / 4.00e-02 / 4.00e-02 (1 of 3 seeds) |" in table
+    assert "| `random640` | not run | not run |" in table
+    assert len(missing) == 3 * len(STRATEGIES) * 2 - 4 and "`heights8_noise0.05_seed1`" in missing
+    assert (tmp_path / "sparsity.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path):
+    from pipeline.studies import trained_steps
+
+    case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights2").with_variant(1, 0.01)
+    case.run_dir.mkdir(parents=True)
+    case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": 1020.4}))
+    text = trained_steps(case, "default")
+    assert text.startswith(" (11779 steps, 1020 s of training) SHORT: the budget's 1020 s guard stopped it at "
+                           "11779 of 24000 steps") and str(case.run_dir) in text
+    case.scores_path.write_text(json.dumps({"iterations": 24000, "wall_s": 612.0}))
+    assert trained_steps(case, "default") == " (24000 steps, 612 s of training)"
+
+
 def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tmp_path, fakes, fast_figures,
                                                                              capsys):
     """A long study can be read while it runs: --tabulate-only trains nothing, tabulates
@@ -323,7 +357,10 @@ def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tm
     assert "| `heights8` (160 points) | 0 | 1 of 2 | full field |" in table
     assert "| `heights4` | 0 | 0 of 2 | full field | not run |" in table
     assert "Not run yet (6 of 10" in table and "`heights4`, `heights4_seed1`" in table
-    assert "6 of 10 cases not run yet" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "6 of 10 cases not run yet" in printed
+    # each case's line says what its training did, and warns when it fell short of the budget
+    assert "study     done         heights8 (10 steps, 2 s of training) SHORT: it stopped at 10 of 24000" in printed
     # the fake trainings record 10 steps of the default budget's 24000: named, with their steps
     assert csv[0].endswith(",iterations,train_wall_s") and csv[1].split(",")[-2:] == ["10", "1.5"]
     assert "Trained fewer than the budget's 24000 steps (4 of 4;" in table and "`heights8` (10 steps)" in table
