@@ -15,7 +15,13 @@ STABILITY = [name for name in builtin_scene_names() if name.startswith("stabilit
 #: run, so that the gap stays in view (an xfail) without spending its many minutes.
 KNOWN_GAPS = {
     "stability_dense_inlet": "friction holds the packing past t = 0.8 s (without it the run stopped at "
-                             "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min",
+                             "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min. "
+                             "Measured at t = 0.78 s: the whole bed sits at eps 0.60-0.613, p_f 4e5 Pa at "
+                             "the inlet, a frictional sound speed sqrt(dp_f/deps / rho_s) of 260 m/s, so "
+                             "dx/c = 2.3e-5 s; the segregated sweeps converge only up to dt ~ 1.2e-4 s "
+                             "(~5 dx/c), above it Theta_s and u oscillate from sweep to sweep in the inlet "
+                             "row by the wall. 16 sweeps, or Theta relaxation 0.5 or 0.35, leave that limit "
+                             "where it is: what would move it is a coupled (Newton) solve of eps, u, Theta",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
                               "only the linearised correction's overshoot: with each sweep's rise of eps held "
                               "below the ceiling (fraction to the boundary) the run reached t = 2 s, but the "
