@@ -49,9 +49,14 @@ def _run_name(probes: str, seed: int, noise: float) -> str:
     return probes + stages.variant_name(seed, noise)
 
 
+def _member(case: stages.Case, probes: str, seed: int, noise: float) -> stages.Case:
+    """The study's case for one strategy, seed and noise level."""
+    return case.with_probes(probes).with_variant(seed, noise)
+
+
 def run_one(args: argparse.Namespace, probes: str, seed: int = 0, noise: float = 0.0) -> str:
     """One case's stages (in a dask worker or here); returns its run directory's name."""
-    case = stages.case_from_args(args).with_probes(probes).with_variant(seed, noise)
+    case = _member(stages.case_from_args(args), probes, seed, noise)
     stages.run_case(case, budget=args.budget, device=args.device, seed=seed, noise=noise,
                     progress=False, report=False)
     return case.run_dir.name
@@ -93,8 +98,7 @@ def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
     or on a dask scheduler."""
     stages.stage_reference(case, resume=True, progress=False)  # once, before any worker reads it
     _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item), unpack=True,
-               outcome=lambda item: trained_steps(case.with_probes(item[0]).with_variant(*item[1:]),
-                                                  args.budget))
+               outcome=lambda item: trained_steps(_member(case, *item), args.budget))
 
 
 def trained_steps(case: stages.Case, budget: str) -> str:
@@ -109,13 +113,21 @@ def trained_steps(case: stages.Case, budget: str) -> str:
     if steps is None or wall_s is None:
         return ""
     text = f" ({steps} steps, {wall_s:.0f} s of training)"
-    planned = BUDGETS.get(budget)
-    if planned is None or steps >= planned.iterations:
+    if not _short_of_budget(steps, budget):
         return text
+    planned = BUDGETS[budget]
     guarded = planned.max_wall_s is not None and wall_s >= planned.max_wall_s
     why = f"the budget's {planned.max_wall_s:g} s guard stopped it" if guarded else "it stopped"
     return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
                    f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine")
+
+
+def _short_of_budget(steps: int | None, budget: str) -> bool:
+    """Whether a training stopped before its budget's steps (the wall-time guard, on a
+    slower or loaded machine): its error is then not the budget's."""
+    from pinn.training import BUDGETS
+
+    return budget in BUDGETS and steps is not None and steps < BUDGETS[budget].iterations
 
 
 def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False,
@@ -156,10 +168,6 @@ def _mean_over_heights(scores: dict, name: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def _format(value) -> str:
-    return "n/a" if value is None else f"{value:.2e}"
-
-
 def parse_noise(text: str | None) -> list[float]:
     """``--noise 0,0.01,0.05`` to [0.0, 0.01, 0.05]; each in [0, 0.25]."""
     if text is None or text == "":
@@ -192,8 +200,7 @@ def sparsity(args: argparse.Namespace) -> int:
     tabulate_only = getattr(args, "tabulate_only", False)
     if tabulate_only:
         present = [(probes, seed, noise) for probes, seed, noise in cases
-                   if stages.is_scored(case.with_probes(probes).with_variant(seed, noise), args.budget,
-                                       args.device, seed)]
+                   if stages.is_scored(_member(case, probes, seed, noise), args.budget, args.device, seed)]
         if not present:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
                            f"under {case.case_dir}; run the study without --tabulate-only")
@@ -202,7 +209,7 @@ def sparsity(args: argparse.Namespace) -> int:
         present = cases
     runs = {}
     for probes, seed, noise in present:
-        member = case.with_probes(probes).with_variant(seed, noise)
+        member = _member(case, probes, seed, noise)
         scores = json.loads(member.scores_path.read_text())
         points = io.open_dataset(member.probes_path).sizes[io.PROBE]
         runs[(probes, seed, noise)] = (points, {
@@ -267,11 +274,10 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     markdown += _noise_summary(summary, counts, noises, len(seeds)) + table
     missing = [f"`{_run_name(probes, seed, noise)}`" for noise in noises for probes in STRATEGIES
                for seed in seeds if (probes, seed, noise) not in runs]
-    planned = BUDGETS[budget].iterations if budget in BUDGETS else None
     short = [f"`{_run_name(*key)}` ({steps} steps)" for key, (_, _, (steps, _)) in runs.items()
-             if planned is not None and steps is not None and steps < planned]
+             if _short_of_budget(steps, budget)]
     if short:
-        markdown += ["", f"Trained fewer than the budget's {planned} steps ({len(short)} of {len(runs)}; the "
+        markdown += ["", f"Trained fewer than the budget's {BUDGETS[budget].iterations} steps ({len(short)} of {len(runs)}; the "
                      f"budget's wall-time guard stops a run early on a slower or loaded machine, so these errors "
                      f"are not the budget's): " + ", ".join(short) + "."]
     if missing:
