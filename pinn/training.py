@@ -784,6 +784,48 @@ class ProgressLines:
               f"{rate:.1f} steps/s, ETA {remaining / 60:.1f} min", file=sys.stderr, flush=True)
 
 
+#: The pace a run's end is projected from: each window of ``PACE_WINDOW_S`` seconds of
+#: wall time gives one projection, and ``PACE_WINDOWS`` in a row must fall past the
+#: budget's wall-time limit before the run says it will be cut short (one window may
+#: hold the physics phase's one-off torch.compile, 10-20 s).
+PACE_WINDOW_S = 30.0
+PACE_WINDOWS = 2
+
+
+class PaceWatch:
+    """Says once, as soon as the pace shows it, that the budget's wall-time guard will
+    stop a run before its last step, so that a machine slower than the budget was
+    sized for is seen in the first minutes, not at the end. The projection is the
+    remaining steps at the last window's pace (the data warm-up runs several times
+    faster than the physics phase, so it never projects too late an end)."""
+
+    def __init__(self, limit: float | None, total: int, start_step: int, wall: Callable[[], float]):
+        self.limit, self.total, self.wall = limit, total, wall
+        self.mark_wall, self.mark_step = wall(), start_step
+        self.over = 0
+        self.said = limit is None
+
+    def check(self, step: int) -> str | None:
+        """The warning, the first time the pace projects past the limit; else None."""
+        if self.said:
+            return None
+        now = self.wall()
+        if now - self.mark_wall < PACE_WINDOW_S or step <= self.mark_step:
+            return None
+        seconds_per_step = (now - self.mark_wall) / (step - self.mark_step)
+        self.mark_wall, self.mark_step = now, step
+        projected = now + (self.total - step) * seconds_per_step
+        self.over = self.over + 1 if projected > self.limit else 0
+        if self.over < PACE_WINDOWS:
+            return None
+        self.said = True
+        reach = step + int(max(self.limit - now, 0.0) / seconds_per_step)
+        return (f"at {1e3 * seconds_per_step:.1f} ms a step (the last {PACE_WINDOW_S:g} s) its {self.total} steps "
+                f"need about {projected:.0f} s: the wall-time limit of {self.limit:g} s will stop it near step "
+                f"{reach}, short of its budget. This machine is slower than the budget was sized for "
+                f"(`pipeline bench pinn` times one step)")
+
+
 def train(
     model: GranularPINN,
     problem: TrainingProblem,
@@ -797,6 +839,7 @@ def train(
     stop_after: int | None = None,
     snapshot_every: int = 100,
     max_failures: int = 8,
+    label: str | None = None,
 ) -> TrainingResult:
     """Train ``model`` on ``problem`` for ``budget.iterations`` steps of ``budget.preset``.
 
@@ -806,6 +849,7 @@ def train(
     of wall time and at the end; its numbers go into ``history['monitor']``.
     ``stop_after``: stop (with a checkpoint) after this many steps in total, as an
     interruption would; the rest of the schedule is unchanged.
+    ``label``: what the run's warnings name (its directory; the budget's name if None).
     """
     preset = PRESETS[budget.preset]
     total = budget.iterations
@@ -894,6 +938,8 @@ def train(
     elif progress:
         # a log file (nohup, a batch job): a plain line every 30 s instead of a bar
         lines = ProgressLines(f"train {budget.name}", total, step)
+    pace = PaceWatch(budget.max_wall_s, total, step, wall)
+
     def after_step(terms: dict, w_data: float, learning_rate: float) -> bool:
         """Log, monitor, checkpoint; True when the wall-time guard says stop."""
         nonlocal last_monitor
@@ -920,6 +966,14 @@ def train(
             bar.update(1)
         if lines is not None:
             lines.maybe(step, history["log"], w_data)
+        warning = pace.check(step)
+        if warning is not None:
+            # a warning, not progress: said with progress off too (a study's workers)
+            message = f"train {label or budget.name}: warning: {warning}"
+            if bar is not None:
+                bar.write(message)
+            else:
+                print(message, file=sys.stderr, flush=True)
         if monitor is not None and time.perf_counter() - last_monitor >= budget.monitor_seconds:
             record_monitor()
             last_monitor = time.perf_counter()

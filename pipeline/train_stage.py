@@ -528,7 +528,7 @@ def run_train(
         return numbers
 
     result = train(model, problem, budget, seed=seed, state=state, checkpoint=checkpoint,
-                   monitor=monitor, progress=progress, stop_after=stop_after)
+                   monitor=monitor, progress=progress, stop_after=stop_after, label=str(out_dir))
 
     fields = reconstructed_fields(model, problem.collocation, shape, scene)
     errors = {name: result.state["history"]["monitor"][f"l2_{name}"][-1] for name in io.SCORED}

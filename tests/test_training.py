@@ -218,3 +218,47 @@ def test_warmup_objective_by_hand():
     terms = training.warmup_terms(model, TrainingProblem(SCENE, problem.collocation, problem.probe_points, hotter))
     assert float(terms["loss"]) == pytest.approx(1.0 / values.shape[0], rel=1e-12)
     assert all(float(terms[name]) == 0.0 for name in training.PHYSICS_TERMS)
+
+
+def test_the_pace_watch_says_early_when_the_wall_time_guard_will_cut_a_run_short():
+    """24000 steps under a 1020 s limit: 30 ms a step fits (720 s), 75 ms does not and
+    is said after two windows, with the step the guard will stop at; one slow window
+    (a compile) between fast ones is not enough."""
+    clock = {"t": 0.0}
+
+    def run(paces):
+        clock["t"] = 0.0
+        watch, step, said = training.PaceWatch(1020.0, 24000, 0, lambda: clock["t"]), 0, []
+        for seconds_per_step in paces:
+            for _ in range(int(training.PACE_WINDOW_S / seconds_per_step) + 1):
+                step += 1
+                clock["t"] += seconds_per_step
+                message = watch.check(step)
+                if message is not None:
+                    said.append((step, message))
+        return said
+
+    assert run([0.030] * 10) == []
+    assert run([0.030, 0.200, 0.030, 0.030]) == []
+    said = run([0.075] * 6)
+    assert len(said) == 1
+    step, message = said[0]
+    assert step == pytest.approx(2 * training.PACE_WINDOW_S / 0.075, abs=3)  # the second window's end
+    assert "75.0 ms a step" in message and "wall-time limit of 1020 s" in message
+    reach = int(message.split("near step ")[1].split(",")[0])
+    assert reach == pytest.approx(1020.0 / 0.075, rel=0.01)
+    assert training.PaceWatch(None, 24000, 0, lambda: clock["t"]).check(10 ** 6) is None
+
+
+def test_training_warns_of_a_short_run_with_progress_off(monkeypatch, capsys):
+    monkeypatch.setattr(training, "PACE_WINDOW_S", 0.0)
+    budget = Budget("test", "test_fast", iterations=10 ** 7, checkpoint_every=100, monitor_seconds=1e9,
+                    max_wall_s=60.0)
+    train(small_model(), small_problem(), budget, progress=False, stop_after=6, label="results/pipe/case")
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1
+    assert warnings[0].startswith("train results/pipe/case: warning: at ")
+    assert "the wall-time limit of 60 s will stop it near step" in warnings[0]
+    fits = Budget("test", "test_fast", iterations=6, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=1e6)
+    train(small_model(), small_problem(), fits, progress=False)
+    assert "warning" not in capsys.readouterr().err
