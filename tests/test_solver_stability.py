@@ -14,14 +14,21 @@ STABILITY = [name for name in builtin_scene_names() if name.startswith("stabilit
 #: Cases stated to finish that do not yet, with what was measured (issue 9's note): not
 #: run, so that the gap stays in view (an xfail) without spending its many minutes.
 KNOWN_GAPS = {
-    "stability_dense_inlet": "friction holds the packing past t = 0.8 s (without it the run stopped at "
-                             "0.046 s), but the sweeps then need steps of 1e-4 s and less: over 5 min. "
-                             "Measured at t = 0.78 s: the whole bed sits at eps 0.60-0.613, p_f 4e5 Pa at "
-                             "the inlet, a frictional sound speed sqrt(dp_f/deps / rho_s) of 260 m/s, so "
-                             "dx/c = 2.3e-5 s; the segregated sweeps converge only up to dt ~ 1.2e-4 s "
-                             "(~5 dx/c), above it Theta_s and u oscillate from sweep to sweep in the inlet "
-                             "row by the wall. 16 sweeps, or Theta relaxation 0.5 or 0.35, leave that limit "
-                             "where it is: what would move it is a coupled (Newton) solve of eps, u, Theta",
+    "stability_dense_inlet": "friction holds the packing past t = 0.9 s (without it the run stopped at "
+                             "0.046 s), but the bed keeps compacting (outflow 223 of the 240 kg m-1 s-1 "
+                             "fed in at t = 0.78 s), the steps fall from 1e-4 s at t = 0.8 s to 1.1e-5 s, "
+                             "and at t = 0.918 s (about 14 min) the second inlet row by each wall (x = "
+                             "+-0.051 m, z = 0.009 m) reaches the packing ceiling: it stops, it does not "
+                             "finish. Measured at t = 0.78 s: the whole bed sits at eps 0.60-0.613, p_f 4e5 "
+                             "Pa at the inlet, a frictional sound speed sqrt(dp_f/deps / rho_s) of 260 m/s, "
+                             "so dx/c = 2.3e-5 s; the segregated sweeps converge only up to dt ~ 1.2e-4 s "
+                             "(~5 dx/c), above it u and Theta_s oscillate from sweep to sweep near the "
+                             "inlet. 16 sweeps, Theta relaxation 0.5 or 0.35, Schaeffer viscosity relaxed "
+                             "geometrically by 0.5, or the eps update relaxed by 0.2-0.7 (which converges "
+                             "at 2e-4 s but needs as many sweeps per simulated second) leave that limit "
+                             "where it is, and Johnson-Jackson walls (specularity 0.5) are as slow (dt "
+                             "7.8e-5 s and 8 sweeps a step at t = 0.74 s): what would move it is a coupled "
+                             "(Newton) solve of eps, u, Theta",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
                               "only the linearised correction's overshoot: with each sweep's rise of eps held "
                               "below the ceiling (fraction to the boundary) the run reached t = 2 s, but the "
