@@ -25,8 +25,9 @@ KNOWN_GAPS = {
                              "(~5 dx/c), above it u and Theta_s oscillate from sweep to sweep near the "
                              "inlet. 16 sweeps, Theta relaxation 0.5 or 0.35, Schaeffer viscosity relaxed "
                              "geometrically by 0.5, or the eps update relaxed by 0.2-0.7 (which converges "
-                             "at 2e-4 s but needs as many sweeps per simulated second) leave that limit "
-                             "where it is, and Johnson-Jackson walls (specularity 0.5) are as slow (dt "
+                             "at 2e-4 s but needs as many sweeps per simulated second), or Anderson "
+                             "acceleration of the sweeps (depth 3-8: 13 sweeps at 5e-4 s, 28 at 1e-3 s) "
+                             "leave that limit where it is, and Johnson-Jackson walls (specularity 0.5) are as slow (dt "
                              "7.8e-5 s and 8 sweeps a step at t = 0.74 s): what would move it is a coupled "
                              "(Newton) solve of eps, u, Theta",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
