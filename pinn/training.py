@@ -794,8 +794,8 @@ PACE_WINDOWS = 2
 
 class PaceWatch:
     """Says once, as soon as the pace shows it, that the budget's wall-time guard will
-    stop a run before its last step, so that a machine slower than the budget was
-    sized for is seen in the first minutes, not at the end. The projection is the
+    stop a run before its last step, so that a machine (or a residual engine) slower
+    than the budget was sized for is seen in the first minutes, not at the end. The projection is the
     remaining steps at the last window's pace (the data warm-up runs several times
     faster than the physics phase, so it never projects too late an end)."""
 
@@ -822,8 +822,8 @@ class PaceWatch:
         reach = step + int(max(self.limit - now, 0.0) / seconds_per_step)
         return (f"at {1e3 * seconds_per_step:.1f} ms a step (the last {PACE_WINDOW_S:g} s) its {self.total} steps "
                 f"need about {projected:.0f} s: the wall-time limit of {self.limit:g} s will stop it near step "
-                f"{reach}, short of its budget. This machine is slower than the budget was sized for "
-                f"(`pipeline bench pinn` times one step)")
+                f"{reach}, short of its budget: a step takes longer here than the budget was sized for "
+                f"(`pipeline bench pinn` times one)")
 
 
 def train(
