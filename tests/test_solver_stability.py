@@ -28,8 +28,14 @@ KNOWN_GAPS = {
                              "at 2e-4 s but needs as many sweeps per simulated second), or Anderson "
                              "acceleration of the sweeps (depth 3-8: 13 sweeps at 5e-4 s, 28 at 1e-3 s) "
                              "leave that limit where it is, and Johnson-Jackson walls (specularity 0.5) are as slow (dt "
-                             "7.8e-5 s and 8 sweeps a step at t = 0.74 s): what would move it is a coupled "
-                             "(Newton) solve of eps, u, Theta",
+                             "7.8e-5 s and 8 sweeps a step at t = 0.74 s). Alone, with mu and Theta frozen, "
+                             "the eps-u correction loop itself diverges at 5e-4 s (x5 an iteration); a "
+                             "SIMPLEC-type correction (only the transient and convective parts of a_P in "
+                             "its d) makes it converge and the step too, in 9 / 16 sweeps at 5e-4 / 1e-3 s "
+                             "(Theta's inlet row is then the slow mode), but from t = 0.78 s that run packed "
+                             "the same cells at t = 0.9146 s: the packing is where the discrete solution "
+                             "goes with this inlet by a no-slip wall, not a failure of the sweeps, so a "
+                             "coupled (Newton) solve of eps, u, Theta would make it faster, not finish",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
                               "only the linearised correction's overshoot: with each sweep's rise of eps held "
                               "below the ceiling (fraction to the boundary) the run reached t = 2 s, but the "
