@@ -795,9 +795,9 @@ PACE_WINDOWS = 2
 class PaceWatch:
     """Says once, as soon as the pace shows it, that the budget's wall-time guard will
     stop a run before its last step, so that a machine (or a residual engine) slower
-    than the budget was sized for is seen in the first minutes, not at the end. The projection is the
-    remaining steps at the last window's pace (the data warm-up runs several times
-    faster than the physics phase, so it never projects too late an end)."""
+    than the budget was sized for is seen in the first minutes, not at the end. The
+    projection is the remaining steps at the last window's pace (the data warm-up runs
+    several times faster than the physics phase, so it never projects too late an end)."""
 
     def __init__(self, limit: float | None, total: int, start_step: int, wall: Callable[[], float]):
         self.limit, self.total, self.wall = limit, total, wall
