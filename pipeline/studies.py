@@ -277,9 +277,9 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     short = [f"`{_run_name(*key)}` ({steps} steps)" for key, (_, _, (steps, _)) in runs.items()
              if _short_of_budget(steps, budget)]
     if short:
-        markdown += ["", f"Trained fewer than the budget's {BUDGETS[budget].iterations} steps ({len(short)} of {len(runs)}; the "
-                     f"budget's wall-time guard stops a run early on a slower or loaded machine, so these errors "
-                     f"are not the budget's): " + ", ".join(short) + "."]
+        markdown += ["", f"Trained fewer than the budget's {BUDGETS[budget].iterations} steps ({len(short)} of "
+                     f"{len(runs)}; the budget's wall-time guard stops a run early on a slower or loaded machine, "
+                     f"so these errors are not the budget's): " + ", ".join(short) + "."]
     if missing:
         markdown += ["", f"Not run yet ({len(missing)} of {len(missing) + len(runs)}; tabulated with `--tabulate-only`): "
                      + ", ".join(missing) + "."]
@@ -441,8 +441,6 @@ def cost_points(model_path: Path) -> dict[str, np.ndarray]:
         raise BadInput(f"{model_path}: no full-field L2 record in its history (a model.h5 from before it "
                        f"was kept); retrain it")
     return {key: np.asarray(values, dtype=float) for key, values in points.items()}
-
-
 
 
 def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
