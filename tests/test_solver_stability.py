@@ -35,7 +35,11 @@ KNOWN_GAPS = {
                              "coupled (Newton) solve of eps, u, Theta would make it faster, not finish. "
                              "Johnson-Jackson walls (specularity 0.5) instead of no-slip pass t = 0.92 s unpacked, "
                              "but their steps are as short (7.8e-5 s and 8 sweeps at t = 0.74 s) and fall to 2e-5 "
-                             "s by t = 0.946 s (28 min)",
+                             "s by t = 0.946 s (28 min). Both together (Johnson-Jackson walls, the SIMPLEC-type "
+                             "correction, 16 sweeps, run from t = 0) take steps of 4e-4 to 8e-4 s (t = 0.68 s at "
+                             "step 631) and still pack the second inlet row at t = 0.960 s, now at x = 0.039 m "
+                             "(0.962 s at x = 0.045 m with 8 sweeps): the slip walls delay the packing by 0.04 s "
+                             "and move it inward, they do not remove it",
     "stability_near_packing": "the first cells at the inlet still reach the packing ceiling at t = 0.05 s. Not "
                               "only the linearised correction's overshoot: with each sweep's rise of eps held "
                               "below the ceiling (fraction to the boundary) the run reached t = 2 s, but the "
@@ -45,9 +49,21 @@ KNOWN_GAPS = {
                               "stress p_f sin(phi) (2e4 Pa) stops it in ~0.015 s. Started instead from a loose "
                               "bed (eps 0.45, below the friction onset) it reached t = 0.999 s, then the inlet "
                               "cell at the no-slip wall (x = 0.057 m, z = 0.003 m) packed, as dense_inlet's does: "
-                              "the inlet feeds that cell the full flux, which can leave only sideways",
-    "stability_gravity_against_fast": "the slow wall layers fall back and compact; with friction the steps "
-                                      "shrink to 1e-4 s at t = 1.4 s",
+                              "the inlet feeds that cell the full flux, which can leave only sideways. The "
+                              "SIMPLEC-type correction with 16 sweeps takes steps of 6e-5 to 1.3e-4 s, about 5x "
+                              "those of the committed code, and packs the same cell (x = -0.057 m, z = 0.003 m) at "
+                              "t = 0.048 s",
+    "stability_gravity_against_fast": "the slow wall layers fall back and compact, and by t = 1.44 s the "
+                                      "whole channel is one frictional plug (eps 0.607-0.612 from z = 0.02 to "
+                                      "0.6 m, 0.60 up to 0.78 m, u_z 0.12-1.18 m/s, 122 kg m-1 inside, 81 of "
+                                      "the 120 kg m-1 s-1 fed in leaving), not the dilute climb the scene "
+                                      "expects; its frictional sound speed (~220 m/s, dx/c = 2.7e-5 s) holds "
+                                      "the steps at 5e-5 to 8e-5 s with 4-7 sweeps, so t = 5 s would take "
+                                      "~70000 steps. "
+                                      "From that state a step of 1.5e-4 or 3e-4 s makes the Theta_s sweeps "
+                                      "diverge in the inlet row (Theta_s up to 9 m2 s-2 there), with 16 sweeps "
+                                      "and Theta relaxation 0.6 too; the SIMPLEC-type correction that helps "
+                                      "dense_inlet changes nothing here",
 }
 
 
