@@ -40,8 +40,9 @@ import scipy.sparse.linalg as sparse_linalg
 from cfd import faces as fc
 
 
-#: Relative residual to which a solve preconditioned by reused LU factors is taken;
-#: far below the sweep tolerance, so reuse changes results only at round-off level.
+#: Relative residual to which a solve preconditioned by reused LU factors is taken by
+#: default (a scene may set ``[solver] linear_tolerance``); far below the sweep
+#: tolerance, so reuse changes results only at round-off level.
 REUSE_TOLERANCE = 1e-12
 #: Preconditioned iterations allowed before the factors count as stale.
 REUSE_ITERATIONS = 8
@@ -107,10 +108,11 @@ class DirectBackend:
     name = "direct"
 
     def __init__(self, nx: int, nz: int, dx: float, dz: float, dirichlet: dict[str, Dirichlet],
-                 convection: str = "upwind"):
+                 convection: str = "upwind", tolerance: float = REUSE_TOLERANCE):
         self.nx, self.nz, self.dx, self.dz = nx, nz, dx, dz
         self.dirichlet = dirichlet
         self.convection = convection
+        self.tolerance = tolerance
         ids = np.arange(nx * nz).reshape(nz, nx)
         self._ids = ids
         # neighbour pairs: x-direction (L, R) interior faces, z-direction (S, N)
@@ -122,7 +124,7 @@ class DirectBackend:
         self.reused = self.factorised = 0
 
     def solve(self, name: str, equation: Equation, guess: np.ndarray) -> np.ndarray:
-        """Solve to a relative residual of REUSE_TOLERANCE: BiCGSTAB preconditioned by
+        """Solve to a relative residual of ``tolerance``: BiCGSTAB preconditioned by
         the last LU factors of this equation while that converges within
         REUSE_ITERATIONS (the matrices change little from sweep to sweep and step to
         step), else a fresh SuperLU factorisation and a direct solve."""
@@ -132,7 +134,7 @@ class DirectBackend:
         factors = self._factors.get(name)
         if factors is not None:
             preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve)
-            solution, info = sparse_linalg.bicgstab(matrix, rhs, x0=guess.ravel(), rtol=REUSE_TOLERANCE,
+            solution, info = sparse_linalg.bicgstab(matrix, rhs, x0=guess.ravel(), rtol=self.tolerance,
                                                     atol=0.0, maxiter=REUSE_ITERATIONS, M=preconditioner)
             if info == 0 and np.all(np.isfinite(solution)):
                 self.reused += 1

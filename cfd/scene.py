@@ -29,6 +29,7 @@ import numpy as np
 
 from cfd.errors import BadInput
 from cfd.faces import CONVECTION_SCHEMES
+from cfd.linear import REUSE_TOLERANCE
 
 SCENE_PACKAGE = "cfd.scenes"
 
@@ -118,6 +119,13 @@ class SolverSettings:
     oscillate from sweep to sweep (an odd-even mode along the wall that decays by
     about 0.9 a sweep, measured on stability_dense_inlet at t = 0.5 s); 0.7 makes
     it converge in 3 sweeps there. Only scenes that measured the need set it.
+    ``linear_tolerance`` the relative residual to which the direct backend takes each
+    linear solve that reuses earlier LU factors (:data:`cfd.linear.REUSE_TOLERANCE`
+    by default; the FiPy backend solves by LU). Measured on ``pipe_coarse`` (idle,
+    one core): 1e-6 for every equation takes 40 % less CPU time (107 s against 180
+    s; 516 steps against 503) and moves the fields by at most 1e-4 of their RMS
+    (u_x; eps_s 2e-5), under the sweep tolerance, with the mass balance at 3.6e-7. No
+    scene sets it yet: the committed ``pipe.nc`` and every score rest on 1e-12.
     """
 
     dt_initial: float = 1e-3
@@ -128,6 +136,7 @@ class SolverSettings:
     checkpoint_seconds: float = 120.0
     convection: str = "upwind"
     theta_relaxation: float = 1.0
+    linear_tolerance: float = REUSE_TOLERANCE
 
 
 @dataclass(frozen=True)
@@ -433,6 +442,8 @@ def _validate(scene: Scene, origin: str) -> None:
         fail("solver.convection", f"must be one of {list(CONVECTION_SCHEMES)}, got {solver.convection!r}")
     if not 0.0 < solver.theta_relaxation <= 1.0:
         fail("solver.theta_relaxation", f"must lie in (0, 1], got {solver.theta_relaxation}")
+    if not 0.0 < solver.linear_tolerance < 1.0:
+        fail("solver.linear_tolerance", f"must lie in (0, 1), got {solver.linear_tolerance}")
     if not solver.dt_min <= solver.dt_initial <= solver.dt_max:
         fail("solver.dt_initial", f"must lie in [dt_min, dt_max] = [{solver.dt_min}, {solver.dt_max}], "
                                   f"got {solver.dt_initial}")

@@ -331,7 +331,8 @@ class KTGFSolver:
             "theta_s": Dirichlet(inlet=inlet.theta_s),
         }
         if backend == "direct":
-            self.backend = DirectBackend(nx, nz, self.dx, self.dz, dirichlet, convection=self.convection)
+            self.backend = DirectBackend(nx, nz, self.dx, self.dz, dirichlet, convection=self.convection,
+                                         tolerance=scene.solver.linear_tolerance)
         elif backend == "fipy":
             self.backend = FipyBackend(self.mesh, nx, nz, dirichlet, PRIMARY,
                                        conduction={"theta_s": scene.effects.conduction},

@@ -53,6 +53,7 @@ BAD = [
     (_edited("gravity = [0.0, 0.0]", "gravity = 9.81"), "effects.gravity"),
     (_edited("conduction = true", "conduction = 1"), "effects.conduction"),
     (_edited('velocity = "no-slip"', 'velocity = "sticky"'), "walls.velocity"),
+    (_edited("max_sweeps = 8", "max_sweeps = 8\nlinear_tolerance = 1.5"), "solver.linear_tolerance"),
     (_edited("[inlet]", "[inlet]\n"), None),
     ("[grid\nnx=1", "not valid TOML"),
 ]

@@ -67,6 +67,19 @@ def test_the_flow_has_the_papers_shape(steady_tiny):
     assert np.abs(u_x[z < 0.15]).max() > 5 * np.abs(u_x[z > 0.4]).max()
 
 
+def test_a_looser_linear_tolerance_moves_the_fields_less_than_the_sweep_tolerance():
+    """``[solver] linear_tolerance`` stops each reused-factor solve early; the sweeps
+    still converge every step to the same criterion, so the fields move, but by less
+    than the sweep tolerance (pipe_tiny to 0.5 s, 1e-6 against the default 1e-12)."""
+    scene = shortened(load_scene("pipe_tiny"), end=0.5)
+    default, loose = solver.run(scene), solver.run(shortened(scene, end=0.5, linear_tolerance=1e-6))
+    assert loose.state.step == default.state.step
+    for name in solver.PRIMARY:
+        a, b = loose.mean[name], default.mean[name]
+        moved = float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2)))
+        assert 0.0 < moved < scene.solver.tolerance, name
+
+
 def test_assembled_terms_follow_the_effects():
     pipe = load_scene("pipe")
     terms = solver.assembled_terms(pipe)
