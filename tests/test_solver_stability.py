@@ -50,9 +50,9 @@ KNOWN_GAPS = {
                               "bed (eps 0.45, below the friction onset) it reached t = 0.999 s, then the inlet "
                               "cell at the no-slip wall (x = 0.057 m, z = 0.003 m) packed, as dense_inlet's does: "
                               "the inlet feeds that cell the full flux, which can leave only sideways. The "
-                              "SIMPLEC-type correction with 16 sweeps takes steps of 6e-5 to 1.3e-4 s, about 5x "
-                              "those of the committed code, and packs the same cell (x = -0.057 m, z = 0.003 m) at "
-                              "t = 0.048 s",
+                              "SIMPLEC-type correction with 16 sweeps takes steps of 6e-5 to 1.3e-4 s (the "
+                              "committed code with 8: 1.1e-5 to 3.5e-5 s) and packs the same cell (x = -0.057 "
+                              "m, z = 0.003 m) at t = 0.048 s",
     "stability_gravity_against_fast": "the slow wall layers fall back and compact, and by t = 1.44 s the "
                                       "whole channel is one frictional plug (eps 0.607-0.612 from z = 0.02 to "
                                       "0.6 m, 0.60 up to 0.78 m, u_z 0.12-1.18 m/s, 122 kg m-1 inside, 81 of "
