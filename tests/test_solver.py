@@ -9,6 +9,7 @@ import pytest
 from cfd import closures, solver
 from cfd.errors import SolverFailure
 from cfd.scene import load_scene, parse_scene
+from pipeline.score import l2_relative_error
 
 
 def shortened(scene, end, start=None, **solver_settings):
@@ -75,8 +76,7 @@ def test_a_looser_linear_tolerance_moves_the_fields_less_than_the_sweep_toleranc
     default, loose = solver.run(scene), solver.run(shortened(scene, end=0.5, linear_tolerance=1e-6))
     assert loose.state.step == default.state.step
     for name in solver.PRIMARY:
-        a, b = loose.mean[name], default.mean[name]
-        moved = float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2)))
+        moved = l2_relative_error(loose.mean[name], default.mean[name])
         assert 0.0 < moved < scene.solver.tolerance, name
 
 

@@ -59,11 +59,10 @@ KNOWN_GAPS = {
                                       "the 120 kg m-1 s-1 fed in leaving), not the dilute climb the scene "
                                       "expects; its frictional sound speed (~220 m/s, dx/c = 2.7e-5 s) holds "
                                       "the steps at 5e-5 to 8e-5 s with 4-7 sweeps, so t = 5 s would take "
-                                      "~70000 steps. "
-                                      "From that state a step of 1.5e-4 or 3e-4 s makes the Theta_s sweeps "
-                                      "diverge in the inlet row (Theta_s up to 9 m2 s-2 there), with 16 sweeps "
-                                      "and Theta relaxation 0.6 too; the SIMPLEC-type correction that helps "
-                                      "dense_inlet changes nothing here",
+                                      "~70000 steps. From that state a step of 1.5e-4 or 3e-4 s makes the "
+                                      "Theta_s sweeps diverge in the inlet row (Theta_s up to 9 m2 s-2 there), "
+                                      "with 16 sweeps and Theta relaxation 0.6 too; the SIMPLEC-type correction "
+                                      "that helps dense_inlet changes nothing here",
 }
 
 
