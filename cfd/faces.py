@@ -122,15 +122,18 @@ def interior_z(z_faces: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- convection
 
 #: Face-value rules for convected quantities: first-order upwind, or an upwind cell
-#: value plus half a limited slope (MUSCL, van Leer 1979), with one of three TVD
+#: value plus half a limited slope (MUSCL, van Leer 1979), with one of four TVD
 #: limiters of the slope pair (a, b) = (phi_D - phi_U, phi_U - phi_UU):
 #:   van_leer  2 a b / (a + b)                       (van Leer 1974, harmonic)
 #:   minmod    sign(a) min(|a|, |b|)                 (Roe 1986)
 #:   mc        sign(a) min(2|a|, 2|b|, (|a|+|b|)/2)  (van Leer 1977, monotonised central;
 #:             FiPy's VanLeerConvectionTerm at vanishing Courant number)
+#:   koren     sign(a) min(2|a|, 2|b|, (2|a|+|b|)/3) (Koren 1993; where unlimited, the
+#:             kappa = 1/3 upwind-biased face value phi_U + a/3 + b/6, third order for
+#:             cell averages; the one limiter here not symmetric in a and b)
 #: each zero where a b <= 0 and at most 2|a|, so a face value lies between its upwind
 #: and downwind cell values (the TVD region of Sweby 1984).
-CONVECTION_SCHEMES = ("upwind", "van_leer", "minmod", "mc")
+CONVECTION_SCHEMES = ("upwind", "van_leer", "minmod", "mc", "koren")
 
 
 def limited_slope(scheme: str, downwind: np.ndarray, upwind: np.ndarray) -> np.ndarray:
@@ -144,7 +147,9 @@ def limited_slope(scheme: str, downwind: np.ndarray, upwind: np.ndarray) -> np.n
         return np.where(same_sign, 2.0 * a * b / total, 0.0)
     magnitude = {"minmod": lambda: np.minimum(np.abs(a), np.abs(b)),
                  "mc": lambda: np.minimum(np.minimum(2.0 * np.abs(a), 2.0 * np.abs(b)),
-                                          0.5 * (np.abs(a) + np.abs(b)))}.get(scheme)
+                                          0.5 * (np.abs(a) + np.abs(b))),
+                 "koren": lambda: np.minimum(np.minimum(2.0 * np.abs(a), 2.0 * np.abs(b)),
+                                             (2.0 * np.abs(a) + np.abs(b)) / 3.0)}.get(scheme)
     if magnitude is None:
         raise ValueError(f"unknown convection scheme {scheme!r} (one of {CONVECTION_SCHEMES})")
     return np.where(same_sign, np.sign(a) * magnitude(), 0.0)

@@ -268,7 +268,7 @@ VANISHING_DT = 1e-300
 def limited_correction_term(scheme: str, coeff, var):
     """FiPy's explicit MUSCL convection (``VanLeerConvectionTerm``) of the limited
     face values minus the upwind ones, for the deferred correction. Its limiter is
-    the monotonised central one ("mc"); for "van_leer" and "minmod" only the limiter
+    the monotonised central one ("mc"); for "van_leer", "minmod" and "koren" only the limiter
     is replaced. One term rather than ``VanLeer - ExplicitUpwind``: FiPy negates a
     term by negating its coefficient, which flips that term's upwind direction."""
     from fipy import ExplicitUpwindConvectionTerm, VanLeerConvectionTerm

@@ -113,7 +113,8 @@ class SolverSettings:
     ``max_sweeps`` the sweeps allowed before a step is cut and retried,
     ``checkpoint_seconds`` the wall time between checkpoints, ``convection`` the
     face-value rule of every convected quantity (:data:`cfd.faces.CONVECTION_SCHEMES`:
-    "upwind", first order, or the limited second-order "van_leer", "minmod", "mc"),
+    "upwind", first order, the limited second-order "van_leer", "minmod", "mc", or
+    "koren", limited and third order where smooth),
     ``theta_relaxation`` the fraction of each sweep's change of Theta_s that is kept
     (1: none). Dense, shear-heated wall cells next to the inlet can make Theta_s
     oscillate from sweep to sweep (an odd-even mode along the wall that decays by

@@ -270,7 +270,7 @@ def _pareto_plot(rows: list[dict], path: Path, against: str) -> None:
 
     plt = figures.plt
     figure, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
-    markers = {"upwind": "o", "van_leer": "s", "minmod": "^", "mc": "D"}
+    markers = {"upwind": "o", "van_leer": "s", "minmod": "^", "mc": "D", "koren": "v"}
     for ax, name in zip(axes, COMPARED):
         for scheme in sorted({row["convection"] for row in rows}):
             points = sorted((row["wall_s"], row[f"l2_{name}"], row["nx"], row["nz"])

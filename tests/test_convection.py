@@ -36,6 +36,28 @@ def test_limiters_by_hand():
     assert fc.limited_slope("van_leer", a, b)[0] == pytest.approx(2 * 3 / 4)
     assert fc.limited_slope("mc", a, b)[0] == 2.0      # min(2, 6, 2)
     assert fc.limited_slope("mc", a, np.array([1.5]))[0] == 1.25
+    assert fc.limited_slope("koren", a, b)[0] == pytest.approx(5 / 3)   # min(2, 6, 5/3)
+    assert fc.limited_slope("koren", b, a)[0] == 2.0                    # min(6, 2, 7/3)
+
+
+def test_koren_face_values_of_a_quadratics_cell_averages_are_exact_inside():
+    """Koren's limiter, where it does not limit, is the kappa = 1/3 scheme: from the
+    cell averages of a quadratic it gives the face-centre values exactly (third order),
+    with the flow either way; van Leer's does not."""
+    nz, nx, dz = 12, 3, 0.1
+    lower = np.arange(nz) * dz
+
+    def antiderivative(z):
+        return z + z**2 + z**3 / 3.0       # of (1 + z)^2, rising monotonically
+
+    averages = (antiderivative(lower + dz) - antiderivative(lower)) / dz
+    cell = np.repeat(averages[:, None], nx, axis=1)
+    exact = (1.0 + np.arange(nz + 1) * dz) ** 2
+    flux = np.ones((nz + 1, nx))
+    np.testing.assert_allclose(fc.z_convected(cell, flux, "koren", 1.0)[2:-1, 0], exact[2:-1], rtol=1e-13)
+    np.testing.assert_allclose(fc.z_convected(cell, -flux, "koren", 1.0)[1:-2, 0], exact[1:-2], rtol=1e-13)
+    van_leer = fc.z_convected(cell, flux, "van_leer", 1.0)[2:-1, 0]
+    assert np.max(np.abs(van_leer - exact[2:-1])) > 1e-4
 
 
 @pytest.mark.parametrize("scheme", LIMITED)
