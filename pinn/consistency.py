@@ -64,23 +64,38 @@ def developed_region(x: np.ndarray, z: np.ndarray, developed_from_z: float) -> n
     return rows[:, None] & columns[None, :]
 
 
+def _rms(values: np.ndarray, region: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.asarray(values)[region] ** 2)))
+
+
+def largest_term(terms: dict[str, np.ndarray], region: np.ndarray, scale: float) -> float:
+    """The RMS over ``region`` of an equation's largest physical term, at least
+    ROUND_OFF_FLOOR ``scale``: what its residual is measured against."""
+    physical = [_rms(term, region) for name, term in terms.items() if name != "carried_mass_imbalance"]
+    return max(max(physical), ROUND_OFF_FLOOR * scale)
+
+
 def relative_residuals(balance: dict[str, dict[str, np.ndarray]], region: np.ndarray,
                        scales: dict[str, float]) -> dict[str, float]:
     """RMS residual over ``region`` relative to the RMS of the largest term (at least
     ROUND_OFF_FLOOR ``scales[equation]``), per equation."""
     if not np.any(region):
         raise ValueError("the region holds no cell")
+    return {equation: _rms(sum(balance[equation].values()), region)
+            / largest_term(balance[equation], region, scales[equation]) for equation in EQUATIONS}
 
-    def rms(values):
-        return float(np.sqrt(np.mean(np.asarray(values)[region] ** 2)))
 
-    result = {}
-    for equation in EQUATIONS:
-        terms = balance[equation]
-        physical = [rms(term) for name, term in terms.items() if name != "carried_mass_imbalance"]
-        largest = max(max(physical), ROUND_OFF_FLOOR * scales[equation])
-        result[equation] = rms(sum(terms.values())) / largest
-    return result
+def residual_maps(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,
+                  developed_from_z: float) -> dict[str, np.ndarray]:
+    """Per equation, the residual of every cell (len(z), len(x)) over the RMS of the
+    equation's largest term in the developed region: where a field breaks the
+    equations. The RMS of a map over the developed region is that region's figure of
+    :func:`field_consistency`."""
+    balance = equation_balance(x, z, fields, scene)
+    region = developed_region(x, z, developed_from_z)
+    scales = residual_scales(scene)
+    return {equation: sum(balance[equation].values()) / largest_term(balance[equation], region, scales[equation])
+            for equation in EQUATIONS}
 
 
 def field_consistency(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,

@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="with --residual: height (m) where the developed region starts "
                             "(default: 0.15/0.84 of the field's height)")
     check.add_argument("--json", action="store_true", help="with --residual: one JSON line")
+    check.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                       help="with --residual: also draw each equation's residual map to this PNG file")
 
     predict = commands.add_parser("predict", help="evaluate a trained model.h5 on any grid or at points")
     predict.add_argument("model", type=Path)

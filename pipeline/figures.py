@@ -177,6 +177,30 @@ def l2_figures(scores: dict, title: str, full_path: Path, heights_path: Path) ->
     _save(figure, heights_path)
 
 
+def residual_map_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], region: np.ndarray,
+                        figures: dict, title: str, path: Path) -> None:
+    """``pipeline check --residual --plot``: |residual| of each equation over the RMS
+    of its largest term in the developed region (log scale, 1e-4 to 1), the developed
+    region (``region``, a mask) outlined, its RMS figures in each panel's title."""
+    figure, axes = plt.subplots(1, len(maps), figsize=(2.6 * len(maps), 7.2), sharey=True,
+                                constrained_layout=True)
+    norm = LogNorm(vmin=1e-4, vmax=1.0)
+    for ax, (equation, values) in zip(np.atleast_1d(axes), maps.items()):
+        mesh = ax.pcolormesh(x, z, np.maximum(np.abs(values), 1e-12), norm=norm, cmap="magma",
+                             shading="nearest")
+        ax.contour(x, z, region.astype(float), levels=[0.5], colors="c", linestyles="--", linewidths=0.8)
+        ax.set_title(f"{equation}\ndeveloped {figures['developed'][equation]:.3g}, "
+                     f"whole {figures['whole'][equation]:.3g}", fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_xticks(cell_faces(x))              # the two walls
+        ax.tick_params(axis="x", labelsize=8)
+        ax.set_aspect("equal")
+    np.atleast_1d(axes)[0].set_ylabel("z (m)")
+    figure.colorbar(mesh, ax=axes, shrink=0.6, label="|residual| / RMS of the largest term (developed)")
+    figure.suptitle(title, fontsize=10)
+    _save(figure, path)
+
+
 def _encoded_children(group, named: bool) -> dict:
     """The children of a group written by ``pipeline.train_stage``, by key: members named
     by their keys (model.h5 v2, ``named``) or ``k0, k1, ...`` (v1), the keys in ``__keys__``."""

@@ -640,8 +640,9 @@ def check_main(args: argparse.Namespace) -> int:
     scene = _check_scene(args, raw)
     if getattr(args, "residual", False):
         return _check_residual(args, scene, name_map)
-    if getattr(args, "json", False) or getattr(args, "developed_from", None) is not None:
-        raise BadInput("pipeline check: --json and --developed-from go with --residual")
+    if (getattr(args, "json", False) or getattr(args, "developed_from", None) is not None
+            or getattr(args, "plot", None) is not None):
+        raise BadInput("pipeline check: --json, --developed-from and --plot go with --residual")
     try:
         io.validate_field(raw, str(args.file), scene.material.eps_max)
         form = "already in the contract form (SPEC section 6)"
@@ -682,7 +683,17 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     if developed_from is not None and not z[0] < developed_from < z[-1]:
         raise BadInput(f"--developed-from {developed_from}: must lie inside the field's z range "
                        f"({z[0]:.6g}, {z[-1]:.6g}) m")
+    plot = getattr(args, "plot", None)
+    if plot is not None and plot.suffix.lower() != ".png":
+        raise BadInput(f"--plot {plot}: the residual map is written as PNG; name a .png file")
     figures = field_consistency(x, z, fields, scene, developed_from)
+    if plot is not None:
+        from pinn.consistency import developed_region, residual_maps
+        from pipeline.figures import residual_map_figure
+
+        start = figures["developed_from_z"]
+        residual_map_figure(x, z, residual_maps(x, z, fields, scene, start), developed_region(x, z, start),
+                            figures, f"{args.file.name}: steady-KTGF residual, scene {scene.name}", plot)
     if args.json:
         print(json.dumps(figures), flush=True)
         return 0
@@ -692,6 +703,8 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     for equation in figures["developed"]:
         say(f"  {equation:<12} {figures['developed'][equation]:>10.3g} {figures['whole'][equation]:>10.3g}")
     say(f"  developed region: z > {figures['developed_from_z']:.4g} m, two cells off the walls and the outlet")
+    if plot is not None:
+        say(f"  residual maps: {plot}")
     return 0
 
 

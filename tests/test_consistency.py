@@ -104,8 +104,33 @@ def test_check_residual_takes_the_scene_the_file_records(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["developed"]["energy"] == pytest.approx(1.0)
 
 
+def test_residual_maps_are_what_the_figures_summarise(tmp_path, capsys):
+    """Each map's RMS over the developed region is that region's figure; on the
+    manufactured field the mass map is rho eps a over rho eps a everywhere (1); and
+    --plot draws the maps to a PNG."""
+    from pinn.consistency import developed_region, residual_maps
+
+    x, z = _grid()
+    fields = _uniform()
+    fields["u_z"] = 2.0 * np.repeat(z[:, None], len(x), axis=1)
+    fields["theta_s"] = 1e-3 * (1.0 + 0.5 * np.sin(np.pi * x / 0.12))[None, :] * (1.0 + z[:, None])
+    figures = field_consistency(x, z, fields, SCENE, 0.2)
+    maps = residual_maps(x, z, fields, SCENE, 0.2)
+    region = developed_region(x, z, 0.2)
+    for equation, value in figures["developed"].items():
+        assert np.sqrt(np.mean(maps[equation][region] ** 2)) == pytest.approx(value, rel=1e-12)
+    np.testing.assert_allclose(maps["mass"], 1.0, rtol=1e-9)
+    path = _write(tmp_path, fields)
+    plot = tmp_path / "maps" / "residual.png"
+    assert main(["check", str(path), "--residual", "--plot", str(plot)]) == 0
+    assert f"residual maps: {plot}" in capsys.readouterr().out
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 @pytest.mark.parametrize("extra, message", [
-    (["--json"], "--json and --developed-from go with --residual"),
+    (["--json"], "--json, --developed-from and --plot go with --residual"),
+    (["--plot", "maps.png"], "--json, --developed-from and --plot go with --residual"),
+    (["--residual", "--plot", "maps.pdf"], "--plot maps.pdf: the residual map is written as PNG"),
     (["--residual", "--developed-from", "5.0"], "--developed-from 5.0: must lie inside"),
 ])
 def test_check_residual_bad_arguments_are_one_line(tmp_path, capsys, extra, message):
