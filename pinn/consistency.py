@@ -85,33 +85,33 @@ def relative_residuals(balance: dict[str, dict[str, np.ndarray]], region: np.nda
             / largest_term(balance[equation], region, scales[equation]) for equation in EQUATIONS}
 
 
-def residual_maps(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,
-                  developed_from_z: float) -> dict[str, np.ndarray]:
-    """Per equation, the residual of every cell (len(z), len(x)) over the RMS of the
-    equation's largest term in the developed region: where a field breaks the
-    equations. The RMS of a map over the developed region is that region's figure of
-    :func:`field_consistency`."""
-    balance = equation_balance(x, z, fields, scene)
-    region = developed_region(x, z, developed_from_z)
-    scales = residual_scales(scene)
-    return {equation: sum(balance[equation].values()) / largest_term(balance[equation], region, scales[equation])
-            for equation in EQUATIONS}
-
-
 def field_consistency(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,
                       developed_from_z: float | None = None) -> dict:
     """The SPEC section 7 ``check --residual`` figures of a gridded field:
     ``{"developed": {equation: r}, "whole": {equation: r}, "developed_from_z": z0}``.
     ``developed_from_z`` defaults to DEVELOPED_FRACTION of the field's height (z of
     the last cell face, assuming uniform cells)."""
+    return consistency_maps(x, z, fields, scene, developed_from_z)[0]
+
+
+def consistency_maps(x: np.ndarray, z: np.ndarray, fields: dict[str, np.ndarray], scene: Scene,
+                     developed_from_z: float | None = None) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
+    """:func:`field_consistency`'s figures, and from the same balance, per equation,
+    the residual of every cell (len(z), len(x)) over the RMS of the equation's largest
+    term in the developed region (where a field breaks the equations; a map's RMS over
+    that region is its figure), and the developed region's mask."""
     if developed_from_z is None:
         top = float(z[-1] + 0.5 * (z[-1] - z[-2]))
         developed_from_z = DEVELOPED_FRACTION * top
     balance = equation_balance(x, z, fields, scene)
+    developed = developed_region(x, z, developed_from_z)
     everywhere = np.ones((len(z), len(x)), dtype=bool)
     scales = residual_scales(scene)
-    return {
-        "developed": relative_residuals(balance, developed_region(x, z, developed_from_z), scales),
+    figures = {
+        "developed": relative_residuals(balance, developed, scales),
         "whole": relative_residuals(balance, everywhere, scales),
         "developed_from_z": float(developed_from_z),
     }
+    maps = {equation: sum(balance[equation].values()) / largest_term(balance[equation], developed, scales[equation])
+            for equation in EQUATIONS}
+    return figures, maps, developed

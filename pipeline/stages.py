@@ -671,7 +671,7 @@ def _check_scene(args: argparse.Namespace, raw) -> Scene:
 
 def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, str]) -> int:
     """``check --residual``: the steady-KTGF consistency figures (SPEC section 7)."""
-    from pinn.consistency import field_consistency
+    from pinn.consistency import consistency_maps
 
     normalised, _ = io.read_any_field(args.file, scene.material, name_map)
     x, z = normalised[io.X].values, normalised[io.Z].values
@@ -686,14 +686,12 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     plot = getattr(args, "plot", None)
     if plot is not None and plot.suffix.lower() != ".png":
         raise BadInput(f"--plot {plot}: the residual map is written as PNG; name a .png file")
-    figures = field_consistency(x, z, fields, scene, developed_from)
+    figures, maps, developed = consistency_maps(x, z, fields, scene, developed_from)
     if plot is not None:
-        from pinn.consistency import developed_region, residual_maps
         from pipeline.figures import residual_map_figure
 
-        start = figures["developed_from_z"]
-        residual_map_figure(x, z, residual_maps(x, z, fields, scene, start), developed_region(x, z, start),
-                            figures, f"{args.file.name}: steady-KTGF residual, scene {scene.name}", plot)
+        residual_map_figure(x, z, maps, developed, figures,
+                            f"{args.file.name}: steady-KTGF residual, scene {scene.name}", plot)
     if args.json:
         print(json.dumps(figures), flush=True)
         return 0

@@ -108,14 +108,13 @@ def test_residual_maps_are_what_the_figures_summarise(tmp_path, capsys):
     """Each map's RMS over the developed region is that region's figure; on the
     manufactured field the mass map is rho eps a over rho eps a everywhere (1); and
     --plot draws the maps to a PNG."""
-    from pinn.consistency import developed_region, residual_maps
+    from pinn.consistency import consistency_maps, developed_region
 
     x, z = _grid()
     fields = _uniform()
     fields["u_z"] = 2.0 * np.repeat(z[:, None], len(x), axis=1)
     fields["theta_s"] = 1e-3 * (1.0 + 0.5 * np.sin(np.pi * x / 0.12))[None, :] * (1.0 + z[:, None])
-    figures = field_consistency(x, z, fields, SCENE, 0.2)
-    maps = residual_maps(x, z, fields, SCENE, 0.2)
+    figures, maps, _ = consistency_maps(x, z, fields, SCENE, 0.2)
     region = developed_region(x, z, 0.2)
     for equation, value in figures["developed"].items():
         assert np.sqrt(np.mean(maps[equation][region] ** 2)) == pytest.approx(value, rel=1e-12)
