@@ -118,8 +118,14 @@ class DirectBackend:
         # neighbour pairs: x-direction (L, R) interior faces, z-direction (S, N)
         self._xl, self._xr = ids[:, :-1].ravel(), ids[:, 1:].ravel()
         self._zs, self._zn = ids[:-1].ravel(), ids[1:].ravel()
-        self._rows = np.concatenate([ids.ravel(), self._xl, self._xr, self._zs, self._zn])
-        self._cols = np.concatenate([ids.ravel(), self._xr, self._xl, self._zn, self._zs])
+        rows = np.concatenate([ids.ravel(), self._xl, self._xr, self._zs, self._zn])
+        cols = np.concatenate([ids.ravel(), self._xr, self._xl, self._zn, self._zs])
+        # the compressed-column layout of those (row, column) pairs, fixed by the grid:
+        # each assembly only permutes its coefficients into it (no pair repeats, so this
+        # is the matrix the COO -> CSC conversion builds, without its sort every solve)
+        self._csc_order = np.lexsort((rows, cols))
+        self._csc_indices = rows[self._csc_order].astype(np.int32)
+        self._csc_indptr = np.searchsorted(cols[self._csc_order], np.arange(nx * nz + 1)).astype(np.int32)
         self._factors: dict[str, object] = {}
         self.reused = self.factorised = 0
 
@@ -133,7 +139,10 @@ class DirectBackend:
             rhs = rhs + convection_correction(equation, guess, self.convection, self.dx, self.dz).ravel()
         factors = self._factors.get(name)
         if factors is not None:
-            preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve)
+            # dtype given: without it LinearOperator probes the dtype by one extra
+            # triangular solve of a zero vector (on pipe's first 0.4 s, 3488 of the
+            # 39442 triangular solves, which took 64 % of the run)
+            preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve, dtype=np.float64)
             solution, info = sparse_linalg.bicgstab(matrix, rhs, x0=guess.ravel(), rtol=self.tolerance,
                                                     atol=0.0, maxiter=REUSE_ITERATIONS, M=preconditioner)
             if info == 0 and np.all(np.isfinite(solution)):
@@ -188,7 +197,7 @@ class DirectBackend:
                 rhs[0] += conductance * fixed.inlet
         data = np.concatenate([diagonal.ravel(), lr.ravel(), rl.ravel(), sn.ravel(), ns.ravel()])
         size = nx * nz
-        matrix = sparse.csc_matrix((data, (self._rows, self._cols)), shape=(size, size))
+        matrix = sparse.csc_matrix((data[self._csc_order], self._csc_indices, self._csc_indptr), shape=(size, size))
         return matrix, rhs.ravel()
 
 

@@ -37,6 +37,27 @@ def test_direct_assembly_matches_fipy_terms(seed):
         np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
 
 
+def test_assembly_is_the_coo_conversion_bit_for_bit():
+    """The fixed compressed-column layout holds exactly the matrix that scipy's COO ->
+    CSC conversion of the same five-point triplets builds (so the switch to it left
+    every solve, and pipe.nc, unchanged), in canonical form for SuperLU."""
+    import scipy.sparse as sparse
+
+    nx, nz = 5, 7
+    backend = DirectBackend(nx, nz, 0.01, 0.02, {"phi": Dirichlet(inlet=1.0, walls=0.5)})
+    matrix, _ = backend.assemble("phi", random_equation(np.random.default_rng(4), nx, nz))
+    ids = np.arange(nx * nz).reshape(nz, nx)
+    west, east, south, north = ids[:, :-1].ravel(), ids[:, 1:].ravel(), ids[:-1].ravel(), ids[1:].ravel()
+    rows = np.concatenate([ids.ravel(), west, east, south, north])
+    cols = np.concatenate([ids.ravel(), east, west, north, south])
+    dense = matrix.toarray()
+    assert np.count_nonzero(dense) <= rows.size and not np.any(np.delete(dense.ravel(), rows * nx * nz + cols))
+    converted = sparse.csc_matrix((dense[rows, cols], (rows, cols)), shape=matrix.shape)
+    assert matrix.has_canonical_format
+    for part in ("indptr", "indices", "data"):
+        assert np.array_equal(getattr(matrix, part), getattr(converted, part))
+
+
 def test_reused_factors_solve_to_round_off():
     nx, nz = 8, 12
     rng = np.random.default_rng(3)
