@@ -114,12 +114,12 @@ class DirectBackend:
         self.convection = convection
         self.tolerance = tolerance
         ids = np.arange(nx * nz).reshape(nz, nx)
-        self._ids = ids
         # neighbour pairs: x-direction (L, R) interior faces, z-direction (S, N)
-        self._xl, self._xr = ids[:, :-1].ravel(), ids[:, 1:].ravel()
-        self._zs, self._zn = ids[:-1].ravel(), ids[1:].ravel()
-        rows = np.concatenate([ids.ravel(), self._xl, self._xr, self._zs, self._zn])
-        cols = np.concatenate([ids.ravel(), self._xr, self._xl, self._zn, self._zs])
+        xl, xr = ids[:, :-1].ravel(), ids[:, 1:].ravel()
+        zs, zn = ids[:-1].ravel(), ids[1:].ravel()
+        # (row, column) of the coefficients in assemble()'s order: diagonal, LR, RL, SN, NS
+        rows = np.concatenate([ids.ravel(), xl, xr, zs, zn])
+        cols = np.concatenate([ids.ravel(), xr, xl, zn, zs])
         # the compressed-column layout of those (row, column) pairs, fixed by the grid:
         # each assembly only permutes its coefficients into it (no pair repeats, so this
         # is the matrix the COO -> CSC conversion builds, without its sort every solve)
