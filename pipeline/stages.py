@@ -673,6 +673,9 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     """``check --residual``: the steady-KTGF consistency figures (SPEC section 7)."""
     from pinn.consistency import consistency_maps
 
+    plot = getattr(args, "plot", None)
+    if plot is not None and plot.suffix.lower() != ".png":
+        raise BadInput(f"--plot {plot}: the residual map is written as PNG; name a .png file")
     normalised, _ = io.read_any_field(args.file, scene.material, name_map)
     x, z = normalised[io.X].values, normalised[io.Z].values
     if x.size < 5 or z.size < 5:
@@ -683,9 +686,6 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     if developed_from is not None and not z[0] < developed_from < z[-1]:
         raise BadInput(f"--developed-from {developed_from}: must lie inside the field's z range "
                        f"({z[0]:.6g}, {z[-1]:.6g}) m")
-    plot = getattr(args, "plot", None)
-    if plot is not None and plot.suffix.lower() != ".png":
-        raise BadInput(f"--plot {plot}: the residual map is written as PNG; name a .png file")
     figures, maps, developed = consistency_maps(x, z, fields, scene, developed_from)
     if plot is not None:
         from pipeline.figures import residual_map_figure
