@@ -220,26 +220,42 @@ def train_is_up_to_date(case: Case, budget: str, device: str, seed: int = 0) -> 
                                      budget=budget, device=device, probes=case.probes, seed=seed)
 
 
+def training_key(case: Case, budget: str, device: str, seed: int = 0) -> str:
+    """The key a training of this case would record now (the hash of its scene,
+    reference, probes, budget, device and seed): computed without training, so that a
+    study can tell whether a run recorded elsewhere is still the one it would make."""
+    from pipeline import train_stage
+
+    settings = train_stage.training_settings(case.scene, case.reference_path, case.probes_path,
+                                             train_stage.resolve_budget(budget), device, seed, case.probes)
+    return train_stage.settings_hash(settings)
+
+
+def trained_key(case: Case) -> str | None:
+    """The key the case's ``reconstruction.nc`` records (see :func:`training_key`), or None."""
+    return _recorded_key(case.reconstruction_path, "settings_sha256")
+
+
 # ---------------------------------------------------------------------------------
 # Stages. Each returns True when it ran, False when its output was up to date.
 # ---------------------------------------------------------------------------------
 
-def _recorded_key(path: Path) -> str | None:
-    """The ``inputs_sha256`` a NetCDF or JSON output carries, or None."""
+def _recorded_key(path: Path, name: str = KEY) -> str | None:
+    """The ``inputs_sha256`` (or another key ``name``) a NetCDF or JSON output carries, or None."""
     if not path.is_file():
         return None
     try:
         if path.suffix == ".json":
-            return json.loads(path.read_text()).get(KEY)
+            return json.loads(path.read_text()).get(name)
         if path.suffix == ".md":
             for line in path.read_text().splitlines():
-                if line.startswith(f"<!-- {KEY}:"):
+                if line.startswith(f"<!-- {name}:"):
                     return line.split(":", 1)[1].strip(" ->")
             return None
         import netCDF4
 
         with netCDF4.Dataset(path) as handle:
-            return getattr(handle, KEY, None)
+            return getattr(handle, name, None)
     except Exception:  # an unreadable output is simply not up to date
         return None
 
@@ -295,13 +311,18 @@ def sample_key(case: Case, seed: int, noise: float) -> str:
                               strategy=case.probes, seed=seed, noise=noise)
 
 
+def is_sampled(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
+    """Whether the case's ``probes.nc`` was drawn from its reference with this seed and noise."""
+    return _recorded_key(case.probes_path) == sample_key(case, seed, noise)
+
+
 def stage_sample(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
     """``probes.nc`` from the reference (SPEC section 3)."""
     from pipeline.sample import sample_probes
 
     _require(case.reference_path, "cfd")
     key = sample_key(case, seed, noise)
-    if _recorded_key(case.probes_path) == key:
+    if is_sampled(case, seed, noise):
         say(f"sample    up to date   {case.probes_path}")
         return False
     reference = io.read_field(case.reference_path)

@@ -36,6 +36,10 @@ from pipeline.score import spread
 
 #: Quantities the study tables show, in order.
 SHOWN = io.SCORED
+#: The regions each sparsity run is tabulated over.
+REGIONS = ("full field", "analysis heights (mean)")
+#: The sparsity CSV's column with each run's training key (see :func:`recorded_runs`).
+TRAINING_COLUMN = "training_sha256"
 #: The paper's headline quantities: the noise summary and the cost study show these.
 HEADLINE = ("u_z", "eps_s", "theta_s")
 
@@ -96,7 +100,6 @@ def cluster_client(args: argparse.Namespace):
 def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
     or on a dask scheduler."""
-    stages.stage_reference(case, resume=True, progress=False)  # once, before any worker reads it
     _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item), unpack=True,
                outcome=lambda item: trained_steps(_member(case, *item), args.budget))
 
@@ -189,7 +192,9 @@ def sparsity(args: argparse.Namespace) -> int:
     then the table, the CSV and the figure. ``--tabulate-only`` tabulates the cases that
     are scored and up to date (:func:`pipeline.stages.is_scored`) and names the rest, so a
     long study can be read while it runs: medians then are over the seeds that exist,
-    and the table says how many."""
+    and the table says how many. Either way a case whose run directory holds no scored
+    training but whose row in the study's own CSV is still the training it would make
+    (:func:`recorded_runs`) is read from that row, not trained again."""
     case = stages.case_from_args(args)
     count = int(getattr(args, "seeds", 1))
     if count < 1:
@@ -197,59 +202,106 @@ def sparsity(args: argparse.Namespace) -> int:
     seeds = list(range(count))
     noises = parse_noise(getattr(args, "noise_levels", None))
     cases = [(probes, seed, noise) for noise in noises for probes in STRATEGIES for seed in seeds]
+    out = _studies_dir(case)
+    stem = f"sparsity_{case.name}"
     tabulate_only = getattr(args, "tabulate_only", False)
+    if not tabulate_only:  # once, before any worker reads it
+        stages.stage_reference(case, resume=True, progress=False)
+    scored = [item for item in cases
+              if stages.is_scored(_member(case, *item), args.budget, args.device, item[1])]
+    recorded = recorded_runs(case, args, [item for item in cases if item not in scored], out / f"{stem}.csv")
     if tabulate_only:
-        present = [(probes, seed, noise) for probes, seed, noise in cases
-                   if stages.is_scored(_member(case, probes, seed, noise), args.budget, args.device, seed)]
-        if not present:
+        if not scored and not recorded:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
                            f"under {case.case_dir}; run the study without --tabulate-only")
     else:
-        run_cases(args, case, cases)
-        present = cases
-    runs = {}
-    for probes, seed, noise in present:
+        run_cases(args, case, [item for item in cases if item not in recorded])
+        scored = [item for item in cases if item not in recorded]
+    runs = dict(recorded)
+    for probes, seed, noise in scored:
         member = _member(case, probes, seed, noise)
         scores = json.loads(member.scores_path.read_text())
         points = io.open_dataset(member.probes_path).sizes[io.PROBE]
+        full, heights = REGIONS
         runs[(probes, seed, noise)] = (points, {
-            "full field": scores["full_field"],
-            "analysis heights (mean)": {n: _mean_over_heights(scores, n) for n in SHOWN}},
-            (scores.get("iterations"), scores.get("wall_s")))
-    out = _studies_dir(case)
-    stem = f"sparsity_{case.name}"
-    missing = write_sparsity_outputs(case, args.budget, seeds, noises, runs, out, stem)
-    if not tabulate_only:
+            full: scores["full_field"], heights: {n: _mean_over_heights(scores, n) for n in SHOWN}},
+            (scores.get("iterations"), scores.get("wall_s")), stages.trained_key(member))
+    runs = {item: runs[item] for item in cases if item in runs}
+    missing = write_sparsity_outputs(case, args.budget, seeds, noises, runs, out, stem, recorded=len(recorded))
+    if not tabulate_only and stages.scored_runs(case):
         stages.stage_report(case)
     stages.say(f"study     wrote        {out / stem}.md, .csv, .png"
+               + (f" ({len(recorded)} of {len(cases)} cases read from its CSV)" if recorded else "")
                + (f" ({len(missing)} of {len(cases)} cases not run yet)" if missing else ""))
     return 0
 
 
+def recorded_runs(case: stages.Case, args: argparse.Namespace, items, csv_path: Path) -> dict:
+    """The items whose row in an earlier sparsity CSV still stands: (strategy, seed,
+    noise) -> (points, {region: {quantity: L2}}, (steps, wall s), training key).
+
+    A study's run directories are caches: the committed repository keeps only each noisy
+    run's ``probes.nc`` and ``run.json`` (a trained run is about 5 MB), and its CSV row,
+    which carries the training's key (:data:`TRAINING_COLUMN`, the ``settings_sha256``
+    its ``reconstruction.nc`` recorded). A row stands when the run's ``probes.nc`` is up
+    to date with the reference, seed and noise, and the training this case would make now
+    from that reference and those probes (:func:`pipeline.stages.training_key`: scene,
+    budget, preset, device, seed) has the same key: the study then would train exactly
+    the run whose scores the row holds, so a study resumes on a fresh clone or another
+    machine. A row without a key (an older CSV) never stands."""
+    import csv
+
+    if not (csv_path.is_file() and case.reference_path.is_file()):
+        return {}
+    with csv_path.open(newline="") as stream:
+        rows = [row for row in csv.DictReader(stream) if row.get(TRAINING_COLUMN)]
+    previous = {}
+    for row in rows:
+        item = (row["strategy"], int(row["seed"]), float(row["noise"]))
+        steps, wall_s = row.get("iterations"), row.get("train_wall_s")
+        entry = previous.setdefault(item, (int(row["points"]), {}, (int(steps) if steps else None,
+                                                                    float(wall_s) if wall_s else None),
+                                           row[TRAINING_COLUMN]))
+        entry[1][row["region"]] = {name: float(row[name]) if row.get(name) else None for name in SHOWN}
+    standing = {}
+    for item in items:
+        entry = previous.get(item)
+        member = _member(case, *item)
+        if entry is None or set(entry[1]) != set(REGIONS) or not stages.is_sampled(member, item[1], item[2]):
+            continue
+        if stages.training_key(member, args.budget, args.device, item[1]) == entry[3]:
+            standing[item] = entry
+    return standing
+
+
 def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noises: list[float],
-                           runs: dict, out: Path, stem: str) -> list[str]:
+                           runs: dict, out: Path, stem: str, recorded: int = 0) -> list[str]:
     """``<stem>.csv`` (a row per run and region), ``.md`` (median and min-max over the
     seeds of each strategy and noise level, and the cases not run) and ``.png`` from
     ``runs``: (strategy, seed, noise) -> (probe points, {region: {quantity: L2}},
-    (training steps, training wall s)), over the cases that have run; returns the names
-    of those that have not. A run that trained fewer than the budget's steps (its
-    wall-time guard stops a run early on a slower or loaded machine) is named under the
-    table: its error is not the budget's."""
+    (training steps, training wall s), training key or None), over the cases that have
+    run, ``recorded`` of them read from the CSV's earlier rows (:func:`recorded_runs`);
+    returns the names of those that have not. A run that trained fewer than the budget's
+    steps (its wall-time guard stops a run early on a slower or loaded machine) is named
+    under the table: its error is not the budget's."""
     from pinn.training import BUDGETS
 
-    rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN) + ",iterations,train_wall_s"]
-    for (probes, seed, noise), (points, regions, (steps, wall_s)) in runs.items():
+    rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN) + f",iterations,train_wall_s,{TRAINING_COLUMN}"]
+    for (probes, seed, noise), (points, regions, (steps, wall_s), key) in runs.items():
         for region, values in regions.items():
             rows.append(f"{probes},{points},{noise:g},{seed},{region}," + ",".join(
                 "" if values[n] is None else f"{values[n]:.6e}" for n in SHOWN)
-                + f",{'' if steps is None else steps},{'' if wall_s is None else f'{wall_s:.1f}'}")
+                + f",{'' if steps is None else steps},{'' if wall_s is None else f'{wall_s:.1f}'},{key or ''}")
     markdown = [f"# Sparsity study: `{case.name}`, budget `{budget}`", "",
                 f"L2 relative error (SPEC section 5), full field and mean over the four analysis heights: "
                 f"median over the seeds that have run (column `seeds`; of {len(seeds)}: 0 .. {len(seeds) - 1}), "
                 f"[min, max] when more than one. "
                 f"Noise is relative Gaussian noise on every probe value. Made by `pipeline study sparsity` "
                 f"(code {report.code_commit()}); each run's directory is `<results>/{case.name}/<strategy>"
-                f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained.", ""]
+                f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained"
+                + (f"; {recorded} of the {len(runs)} runs are read from this study's CSV: their directories here "
+                   f"keep only `probes.nc` and `run.json`, and the training key each row carries is the key "
+                   f"their training would have today" if recorded else "") + ".", ""]
     table = ["| strategy | noise | seeds | region | " + " | ".join(f"`{n}`" for n in SHOWN) + " |",
              "|---|---|---|---|" + "---|" * len(SHOWN)]
     summary, counts = {}, {}
@@ -258,7 +310,7 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
             done = [seed for seed in seeds if (probes, seed, noise) in runs]
             counts[(probes, noise)] = len(done)
             label = f"`{probes}` ({runs[(probes, done[0], noise)][0]} points)" if done else f"`{probes}`"
-            for region in ("full field", "analysis heights (mean)"):
+            for region in REGIONS:
                 cells = []
                 for name in SHOWN:
                     median, low, high = spread([runs[(probes, seed, noise)][1][region][name] for seed in done])
@@ -274,7 +326,7 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     markdown += _noise_summary(summary, counts, noises, len(seeds)) + table
     missing = [f"`{_run_name(probes, seed, noise)}`" for noise in noises for probes in STRATEGIES
                for seed in seeds if (probes, seed, noise) not in runs]
-    short = [f"`{_run_name(*key)}` ({steps} steps)" for key, (_, _, (steps, _)) in runs.items()
+    short = [f"`{_run_name(*key)}` ({steps} steps)" for key, (_, _, (steps, _), _) in runs.items()
              if _short_of_budget(steps, budget)]
     if short:
         markdown += ["", f"Trained fewer than the budget's {BUDGETS[budget].iterations} steps ({len(short)} of "

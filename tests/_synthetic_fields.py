@@ -135,6 +135,15 @@ class FakeStages:
             history["l2_u_z"] = 0.3 * np.exp(-iteration / 100.0)
         return case.reconstruction_path
 
+    def training_key(self, case, budget, device, seed=0):
+        return self._train_key(case, budget, seed)
+
+    def trained_key(self, case):
+        import netCDF4
+
+        with netCDF4.Dataset(case.reconstruction_path) as handle:
+            return getattr(handle, "fake_key", None)
+
     def train_is_up_to_date(self, case, budget, device, seed=0):
         import netCDF4
 
@@ -149,4 +158,6 @@ class FakeStages:
         monkeypatch.setattr(stages, "cfd_is_up_to_date", self.cfd_is_up_to_date)
         monkeypatch.setattr(stages, "run_train", self.run_train)
         monkeypatch.setattr(stages, "train_is_up_to_date", self.train_is_up_to_date)
+        monkeypatch.setattr(stages, "training_key", self.training_key)
+        monkeypatch.setattr(stages, "trained_key", self.trained_key)
         return self

@@ -3,6 +3,7 @@ scores as the sequential run, and a worker killed mid-task leaves no half file w
 rerun finishes only what is missing."""
 
 import json
+import shutil
 import time
 
 import numpy as np
@@ -51,8 +52,25 @@ def test_a_local_cluster_gives_the_sequential_scores(tmp_path, forked_workers, c
     assert set(here) == {f"{p}{suffix}" for p in ("heights8", "heights6", "heights4", "heights2", "random640")
                          for suffix in ("", "_noise0.05")}
     assert here == cluster
-    rows = (tmp_path / "cluster" / "studies" / "sparsity_pipe_tiny.csv").read_text().splitlines()
+    csv_path = tmp_path / "cluster" / "studies" / "sparsity_pipe_tiny.csv"
+    rows = csv_path.read_text().splitlines()
     assert rows[0].startswith("strategy,points,noise,seed,region") and len(rows) == 1 + 2 * 10
+    # each row carries the key its training recorded, which is the key the case trains with now
+    args = build_parser().parse_args([*common, "--out", str(tmp_path / "cluster")])
+    for row in rows[1:]:
+        probes, _, noise, seed, *_, key = row.split(",")
+        member = stages.case_from_args(args).with_probes(probes).with_variant(int(seed), float(noise))
+        assert key == stages.trained_key(member) == stages.training_key(member, "test", "cpu", int(seed))
+    # a clone keeps of the noisy runs only probes.nc and run.json: the rerun trains none of them
+    noisy = sorted((tmp_path / "cluster" / "pipe_tiny").glob("*_noise*"))
+    for run in noisy:
+        for path in run.iterdir():
+            if path.name not in ("probes.nc", "run.json"):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+    before = csv_path.read_text()
+    assert main([*common, "--out", str(tmp_path / "cluster"), "--workers", "2"]) == 0
+    assert "(5 of 10 cases read from its CSV)" in capsys.readouterr().out
+    assert csv_path.read_text() == before and not any((run / "model.h5").exists() for run in noisy)
 
 
 def test_a_worker_killed_mid_task_leaves_no_half_file_and_the_rerun_finishes_it(tmp_path, forked_workers):

@@ -5,6 +5,8 @@ external reference on another grid runs end to end. The CFD and training stages 
 fakes here (tests/_synthetic_fields.py), the rest is the real pipeline."""
 
 import json
+import re
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -307,7 +309,7 @@ def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noi
 
     def run(level):
         values = {name: level for name in SHOWN}
-        return 640, {"full field": values, "analysis heights (mean)": values}, (24000, 600.0)
+        return 640, {"full field": values, "analysis heights (mean)": values}, (24000, 600.0), None
 
     runs = {("heights8", seed, 0.0): run(level) for seed, level in enumerate((1e-2, 3e-2, 2e-2))}
     runs[("heights8", 0, 0.05)] = run(4e-2)
@@ -362,10 +364,49 @@ def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tm
     # each case's line says what its training did, and warns when it fell short of the budget
     assert "study     done         heights8 (10 steps, 2 s of training) SHORT: it stopped at 10 of 24000" in printed
     # the fake trainings record 10 steps of the default budget's 24000: named, with their steps
-    assert csv[0].endswith(",iterations,train_wall_s") and csv[1].split(",")[-2:] == ["10", "1.5"]
+    assert csv[0].endswith(",iterations,train_wall_s,training_sha256") and csv[1].split(",")[-3:-1] == ["10", "1.5"]
+    assert re.fullmatch("[0-9a-f]{64}", csv[1].split(",")[-1])
     assert "Trained fewer than the budget's 24000 steps (4 of 4;" in table and "`heights8` (10 steps)" in table
     assert main(["study", "cost", *TINY, *out, "--tabulate-only"]) == 2
     assert "--tabulate-only goes with --cfd" in capsys.readouterr().err
+
+
+def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes(tmp_path, fakes, fast_figures,
+                                                                                capsys):
+    """The repository keeps of a noisy run only probes.nc and run.json, and the study's
+    CSV: a row whose training key is the key the case would train with today stands, so
+    a study on a fresh clone trains nothing again; a run whose probes changed trains
+    again; a CSV row without a key (an older study) counts for nothing."""
+    out = ["--out", str(tmp_path / "results")]
+    study = ["study", "sparsity", *TINY, *out, "--noise", "0,0.05"]
+    assert main(study) == 0
+    calls = fakes.train_calls
+    csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
+    before = csv_path.read_text()
+
+    def keep_only_what_is_committed():
+        for run in (tmp_path / "results" / "pipe_tiny").glob("*_noise*"):
+            for path in run.iterdir():
+                if path.name not in ("probes.nc", "run.json"):
+                    shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+    keep_only_what_is_committed()
+    assert main([*study, "--tabulate-only"]) == 0
+    assert csv_path.read_text() == before
+    table = csv_path.with_suffix(".md").read_text()
+    assert "5 of the 10 runs are read from this study's CSV" in table and "Not run yet" not in table
+    assert main(study) == 0 and fakes.train_calls == calls and csv_path.read_text() == before
+    assert "(5 of 10 cases read from its CSV)" in capsys.readouterr().out
+
+    stale = tmp_path / "results" / "pipe_tiny" / "heights4_noise0.05" / "probes.nc"
+    stale.write_bytes(stale.read_bytes() + b" ")
+    assert main(study) == 0 and fakes.train_calls == calls + 1
+    assert "4 of the 10 runs are read" in csv_path.with_suffix(".md").read_text()
+
+    keep_only_what_is_committed()
+    csv_path.write_text("\n".join(row.rsplit(",", 1)[0] for row in before.splitlines()) + "\n")
+    assert main([*study, "--tabulate-only"]) == 0
+    assert "Not run yet (5 of 10" in csv_path.with_suffix(".md").read_text()
 
 
 def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, capsys):
