@@ -322,7 +322,7 @@ def stage_sample(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
 
     _require(case.reference_path, "cfd")
     key = sample_key(case, seed, noise)
-    if is_sampled(case, seed, noise):
+    if _recorded_key(case.probes_path) == key:
         say(f"sample    up to date   {case.probes_path}")
         return False
     reference = io.read_field(case.reference_path)

@@ -218,11 +218,11 @@ def sparsity(args: argparse.Namespace) -> int:
         run_cases(args, case, [item for item in cases if item not in recorded])
         scored = [item for item in cases if item not in recorded]
     runs = dict(recorded)
+    full, heights = REGIONS
     for probes, seed, noise in scored:
         member = _member(case, probes, seed, noise)
         scores = json.loads(member.scores_path.read_text())
         points = io.open_dataset(member.probes_path).sizes[io.PROBE]
-        full, heights = REGIONS
         runs[(probes, seed, noise)] = (points, {
             full: scores["full_field"], heights: {n: _mean_over_heights(scores, n) for n in SHOWN}},
             (scores.get("iterations"), scores.get("wall_s")), stages.trained_key(member))

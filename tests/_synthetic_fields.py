@@ -161,3 +161,17 @@ class FakeStages:
         monkeypatch.setattr(stages, "training_key", self.training_key)
         monkeypatch.setattr(stages, "trained_key", self.trained_key)
         return self
+
+
+def keep_only_what_git_keeps_of_noisy_runs(case_dir):
+    """Strip each noisy run under ``case_dir`` to what the repository keeps of it
+    (``probes.nc`` and ``run.json``; see .gitignore), as a fresh clone has it."""
+    import shutil
+    from pathlib import Path
+
+    runs = sorted(Path(case_dir).glob("*_noise*"))
+    for run in runs:
+        for path in run.iterdir():
+            if path.name not in ("probes.nc", "run.json"):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+    return runs

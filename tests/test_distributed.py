@@ -3,13 +3,12 @@ scores as the sequential run, and a worker killed mid-task leaves no half file w
 rerun finishes only what is missing."""
 
 import json
-import shutil
 import time
 
 import numpy as np
 import pytest
 
-from _synthetic_fields import FakeStages
+from _synthetic_fields import FakeStages, keep_only_what_git_keeps_of_noisy_runs
 from pipeline import stages, studies
 from pipeline.cli import build_parser, main
 
@@ -62,11 +61,7 @@ def test_a_local_cluster_gives_the_sequential_scores(tmp_path, forked_workers, c
         member = stages.case_from_args(args).with_probes(probes).with_variant(int(seed), float(noise))
         assert key == stages.trained_key(member) == stages.training_key(member, "test", "cpu", int(seed))
     # a clone keeps of the noisy runs only probes.nc and run.json: the rerun trains none of them
-    noisy = sorted((tmp_path / "cluster" / "pipe_tiny").glob("*_noise*"))
-    for run in noisy:
-        for path in run.iterdir():
-            if path.name not in ("probes.nc", "run.json"):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
+    noisy = keep_only_what_git_keeps_of_noisy_runs(tmp_path / "cluster" / "pipe_tiny")
     before = csv_path.read_text()
     assert main([*common, "--out", str(tmp_path / "cluster"), "--workers", "2"]) == 0
     assert "(5 of 10 cases read from its CSV)" in capsys.readouterr().out

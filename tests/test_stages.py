@@ -6,7 +6,6 @@ fakes here (tests/_synthetic_fields.py), the rest is the real pipeline."""
 
 import json
 import re
-import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _synthetic_fields import FakeStages, mfix_style, synthetic_reference
+from _synthetic_fields import FakeStages, keep_only_what_git_keeps_of_noisy_runs, mfix_style, synthetic_reference
 from cfd.scene import load_scene
 from pipeline import figures, io, stages
 from pipeline.cli import main
@@ -383,14 +382,9 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     calls = fakes.train_calls
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     before = csv_path.read_text()
+    case_dir = tmp_path / "results" / "pipe_tiny"
 
-    def keep_only_what_is_committed():
-        for run in (tmp_path / "results" / "pipe_tiny").glob("*_noise*"):
-            for path in run.iterdir():
-                if path.name not in ("probes.nc", "run.json"):
-                    shutil.rmtree(path) if path.is_dir() else path.unlink()
-
-    keep_only_what_is_committed()
+    keep_only_what_git_keeps_of_noisy_runs(case_dir)
     assert main([*study, "--tabulate-only"]) == 0
     assert csv_path.read_text() == before
     table = csv_path.with_suffix(".md").read_text()
@@ -398,12 +392,12 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     assert main(study) == 0 and fakes.train_calls == calls and csv_path.read_text() == before
     assert "(5 of 10 cases read from its CSV)" in capsys.readouterr().out
 
-    stale = tmp_path / "results" / "pipe_tiny" / "heights4_noise0.05" / "probes.nc"
+    stale = case_dir / "heights4_noise0.05" / "probes.nc"
     stale.write_bytes(stale.read_bytes() + b" ")
     assert main(study) == 0 and fakes.train_calls == calls + 1
     assert "4 of the 10 runs are read" in csv_path.with_suffix(".md").read_text()
 
-    keep_only_what_is_committed()
+    keep_only_what_git_keeps_of_noisy_runs(case_dir)
     csv_path.write_text("\n".join(row.rsplit(",", 1)[0] for row in before.splitlines()) + "\n")
     assert main([*study, "--tabulate-only"]) == 0
     assert "Not run yet (5 of 10" in csv_path.with_suffix(".md").read_text()
