@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="sparsity: probe noise levels, e.g. 0,0.01,0.05,0.1 (default: 0)")
     study.add_argument("--scene", default="pipe")
     study.add_argument("--out", type=Path, default=RESULTS)
+    study.add_argument("--quiet", action="store_true",
+                       help="no progress of each case's training (run here: a bar on a terminal, a line "
+                            "every 30 s in a log); the study's own lines stay")
     study.add_argument("--cfd", action="store_true",
                        help="cost: the CFD grid x convection-scheme ladder instead of the PINN budgets")
     study.add_argument("--grids", help="with --cfd: NXxNZ,... each refining the one before by 2 "

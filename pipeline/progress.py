@@ -17,14 +17,18 @@ def on_terminal() -> bool:
     return sys.stderr.isatty()
 
 
+def duration_text(seconds: float) -> str:
+    """A wall time as h:mm:ss."""
+    minutes, seconds = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{seconds:02d}"
+
+
 def eta_text(done: float, total: float, elapsed: float) -> str:
     """Remaining wall time at the rate so far, as h:mm:ss ("?" before any progress)."""
     if done <= 0.0 or elapsed <= 0.0:
         return "?"
-    remaining = max(total - done, 0.0) * elapsed / done
-    minutes, seconds = divmod(int(round(remaining)), 60)
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{seconds:02d}"
+    return duration_text(max(total - done, 0.0) * elapsed / done)
 
 
 class LogLines:

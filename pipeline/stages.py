@@ -648,7 +648,7 @@ def headline(case: Case) -> list[str]:
     return lines
 
 
-def _progress(args: argparse.Namespace | None = None) -> bool:
+def progress_wanted(args: argparse.Namespace | None = None) -> bool:
     """Progress on unless ``--quiet``: a bar on a terminal, lines in a log."""
     return not getattr(args, "quiet", False)
 
@@ -743,7 +743,7 @@ def main(args: argparse.Namespace) -> int:
         if not args.resume and path.is_file() and cfd_is_up_to_date(case.scene, path):
             say(f"cfd       up to date   {path}; nothing to do")
             return 0
-        run_cfd(case.scene, case.results, resume=args.resume, progress=_progress(args))
+        run_cfd(case.scene, case.results, resume=args.resume, progress=progress_wanted(args))
         return 0
     if args.stage == "sample":
         if case.external_reference is not None:
@@ -753,11 +753,11 @@ def main(args: argparse.Namespace) -> int:
     if args.stage == "train":
         if case.external_reference is not None:
             stage_reference(case)
-        stage_train(case, budget=args.budget, device=args.device, resume=args.resume, progress=_progress(args),
-                    seed=int(getattr(args, "seed", 0) or 0))
+        stage_train(case, budget=args.budget, device=args.device, resume=args.resume,
+                    progress=progress_wanted(args), seed=int(getattr(args, "seed", 0) or 0))
         if getattr(args, "validate", None):
             stage_validate(case, budget=args.budget, device=args.device, seed=int(getattr(args, "seed", 0) or 0),
-                           progress=_progress(args), split=args.validate)
+                           progress=progress_wanted(args), split=args.validate)
         return 0
     if args.stage == "score":
         stage_score(case)
@@ -771,7 +771,7 @@ def main(args: argparse.Namespace) -> int:
         # another seed or noise level is another run: results/<case>/<probes>_noise0.05_seed1/
         case = case.with_variant(args.seed, args.noise)
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
-                       progress=_progress(args), validate=getattr(args, "validate", None))
+                       progress=progress_wanted(args), validate=getattr(args, "validate", None))
         elapsed = time.perf_counter() - started
         if ran == 0:
             say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "

@@ -25,12 +25,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 
 from cfd.errors import BadInput
 from pipeline import io, report, stages
+from pipeline.progress import duration_text, eta_text
 from pipeline.sample import STRATEGIES
 from pipeline.score import spread
 
@@ -58,11 +60,13 @@ def _member(case: stages.Case, probes: str, seed: int, noise: float) -> stages.C
     return case.with_probes(probes).with_variant(seed, noise)
 
 
-def run_one(args: argparse.Namespace, probes: str, seed: int = 0, noise: float = 0.0) -> str:
-    """One case's stages (in a dask worker or here); returns its run directory's name."""
+def run_one(args: argparse.Namespace, probes: str, seed: int = 0, noise: float = 0.0, *,
+            progress: bool = False) -> str:
+    """One case's stages (in a dask worker or here); returns its run directory's name.
+    ``progress``: the training's bar or log lines (:func:`_run_tasks` turns it on here)."""
     case = _member(stages.case_from_args(args), probes, seed, noise)
     stages.run_case(case, budget=args.budget, device=args.device, seed=seed, noise=noise,
-                    progress=False, report=False)
+                    progress=progress, report=False)
     return case.run_dir.name
 
 
@@ -97,11 +101,11 @@ def cluster_client(args: argparse.Namespace):
     return distributed.Client(cluster), cluster
 
 
-def run_cases(args: argparse.Namespace, case: stages.Case, cases) -> None:
+def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=()) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
-    or on a dask scheduler."""
+    or on a dask scheduler. ``ready``: the cases already up to date (no pace for them)."""
     _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item), unpack=True,
-               outcome=lambda item: trained_steps(_member(case, *item), args.budget))
+               outcome=lambda item: trained_steps(_member(case, *item), args.budget), ready=ready)
 
 
 def trained_steps(case: stages.Case, budget: str) -> str:
@@ -133,23 +137,53 @@ def _short_of_budget(steps: int | None, budget: str) -> bool:
     return budget in BUDGETS and steps is not None and steps < BUDGETS[budget].iterations
 
 
+class StudyPace:
+    """The study's own progress line, for a log of many hours: after each case that had
+    work to do, how many of those are done and the wall time left at the pace so far
+    (cases done per second of the study, so it holds for parallel workers too). Cases
+    already up to date take seconds and count for nothing."""
+
+    def __init__(self, items, ready=(), clock=time.monotonic):
+        self.ready = set(ready)
+        self.total = sum(1 for item in items if item not in self.ready)
+        self.done, self.clock = 0, clock
+        self.started = clock()
+
+    def line(self, item) -> str | None:
+        if item in self.ready:
+            return None
+        self.done += 1
+        elapsed = self.clock() - self.started
+        left = "none left" if self.done >= self.total else f"ETA {eta_text(self.done, self.total, elapsed)}"
+        return (f"study     pace         {self.done} of {self.total} cases to run done in "
+                f"{duration_text(elapsed)}, {left}")
+
+
 def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False,
-               outcome=None) -> None:
+               outcome=None, ready=()) -> None:
     """``function(args, item)`` (``function(args, *item)`` with ``unpack``) for every
     item: here in turn, or as one dask task each on a LocalCluster (``--workers``) or a
     scheduler (``--scheduler``). A line says when each item is done, with
-    ``outcome(item)`` after its label when given."""
+    ``outcome(item)`` after its label when given, and a :class:`StudyPace` line after
+    each item not in ``ready``. Here, each item's own progress (the training's bar, or
+    its lines in a log) is on unless ``--quiet``; a worker's stderr is not this log, so
+    there it stays off."""
     def call(item):
         return (args, *item) if unpack else (args, item)
 
+    pace = StudyPace(items, ready)
+
     def done(item) -> None:
         stages.say(f"study     done         {label(item)}{outcome(item) if outcome else ''}")
+        line = pace.line(item)
+        if line is not None:
+            stages.say(line)
 
     client, cluster = cluster_client(args)
     if client is None:
-        for item in items:
-            stages.say(f"study     ---          {label(item)}")
-            function(*call(item))
+        for number, item in enumerate(items, 1):
+            stages.say(f"study     ---          {label(item)} (case {number} of {len(items)})")
+            function(*call(item), progress=stages.progress_wanted(args))
             done(item)
         return
     try:
@@ -215,7 +249,7 @@ def sparsity(args: argparse.Namespace) -> int:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
                            f"under {case.case_dir}; run the study without --tabulate-only")
     else:
-        run_cases(args, case, [item for item in cases if item not in recorded])
+        run_cases(args, case, [item for item in cases if item not in recorded], ready=scored)
         scored = [item for item in cases if item not in recorded]
     runs = dict(recorded)
     full, heights = REGIONS
@@ -439,10 +473,10 @@ def cost_case(case: stages.Case, budget: str) -> stages.Case:
     return stages.linked_case(case.scene, root, COST_PROBES, case.reference_path)
 
 
-def run_cost_one(args: argparse.Namespace, budget: str) -> str:
+def run_cost_one(args: argparse.Namespace, budget: str, *, progress: bool = False) -> str:
     """One budget-engine run's stages (in a dask worker or here); returns the budget."""
     case = cost_case(stages.case_from_args(args), budget)
-    stages.run_case(case, budget=budget, device=args.device, progress=False, report=False)
+    stages.run_case(case, budget=budget, device=args.device, progress=progress, report=False)
     return budget
 
 

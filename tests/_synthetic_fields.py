@@ -89,6 +89,7 @@ class FakeStages:
         self.cfd_calls = 0
         self.train_calls = 0
         self.train_seeds = []
+        self.train_progress = []  # each training's progress flag (bar or log lines)
         self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
 
@@ -118,6 +119,7 @@ class FakeStages:
 
         self.train_calls += 1
         self.train_seeds.append(seed)
+        self.train_progress.append(progress)
         if self.interrupt_training:
             raise KeyboardInterrupt
         reference = io.read_field(case.reference_path)

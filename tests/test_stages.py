@@ -301,6 +301,39 @@ def test_study_sparsity_runs_every_strategy_and_tabulates(tmp_path, fakes, fast_
     assert "## `heights2`" in text and "## `random640`" in text
 
 
+def test_a_study_log_shows_each_case_its_training_progress_and_the_time_left(tmp_path, fakes, fast_figures,
+                                                                           capsys):
+    """Under nohup a study of many hours shows in its log which case runs, each
+    training's own progress (unless --quiet) and the wall time left; a case already up
+    to date counts for nothing in that pace."""
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["study", "sparsity", *TINY, *out]) == 0
+    printed = capsys.readouterr().out
+    assert "study     ---          heights8 (case 1 of 5)" in printed
+    assert "study     ---          random640 (case 5 of 5)" in printed
+    paces = [line for line in printed.splitlines() if line.startswith("study     pace")]
+    assert len(paces) == 5 and paces[0].startswith("study     pace         1 of 5 cases to run done in 0:")
+    assert "ETA " in paces[0] and paces[-1].endswith(", none left")
+    assert fakes.train_progress == [True] * 5
+    assert main(["study", "sparsity", *TINY, *out, "--seeds", "2", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert fakes.train_progress == [True] * 5 + [False] * 5
+    # the five seed-0 cases were up to date: the pace counts the five that trained
+    paces = [line for line in printed.splitlines() if line.startswith("study     pace")]
+    assert len(paces) == 5 and paces[-1].startswith("study     pace         5 of 5 cases to run done in")
+
+
+def test_the_study_pace_projects_the_cases_left_from_those_done():
+    from pipeline.studies import StudyPace
+
+    times = iter([0.0, 100.0, 300.0, 330.0])
+    pace = StudyPace(["a", "b", "c", "d"], ready={"a"}, clock=lambda: next(times))
+    assert pace.line("a") is None
+    assert pace.line("b") == "study     pace         1 of 3 cases to run done in 0:01:40, ETA 0:03:20"
+    assert pace.line("c") == "study     pace         2 of 3 cases to run done in 0:05:00, ETA 0:02:30"
+    assert pace.line("d") == "study     pace         3 of 3 cases to run done in 0:05:30, none left"
+
+
 def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noise(tmp_path):
     """The study's first table: a row per strategy, a column per noise level, the median
     of u_z / eps_s / theta_s over the seeds that ran, a partial cell saying how many."""
