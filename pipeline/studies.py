@@ -181,9 +181,10 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
 
     client, cluster = cluster_client(args)
     if client is None:
+        progress = stages.progress_wanted(args)
         for number, item in enumerate(items, 1):
             stages.say(f"study     ---          {label(item)} (case {number} of {len(items)})")
-            function(*call(item), progress=stages.progress_wanted(args))
+            function(*call(item), progress=progress)
             done(item)
         return
     try:
