@@ -44,7 +44,7 @@ from pipeline import io, report, stages, validation
 VERDICT_MARGIN = 0.10
 COLUMNS = ("method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s",
            "heldout_u_x", "heldout_u_z", "heldout_eps_s", "heldout_theta_s", "heldout_geomean",
-           "final_loss_physics", "final_loss_data", "verdict")
+           "heldout_above_noise", "final_loss_physics", "final_loss_data", "verdict")
 #: Logged steps averaged for the final training losses (the minibatch losses are noisy).
 FINAL_LOSS_WINDOW = 20
 
@@ -95,6 +95,9 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
            **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
            "final_loss_physics": physics, "final_loss_data": data}
     row["heldout_geomean"] = validation.geometric_mean({q: held[q] for q in validation.QUANTITIES})
+    if noise:
+        row["heldout_above_noise"] = validation.geometric_mean(
+            validation.above_noise({q: held[q] for q in validation.QUANTITIES}, noise))
     return row
 
 
@@ -106,15 +109,33 @@ def variant_list(base: str, methods: str, combine: list[str]) -> list[tuple[str,
             + [base_methods + tuple(c.split("+")) for c in combine])
 
 
+def judged_by(rows) -> str:
+    """The held-out figure the verdicts read: ``heldout_above_noise`` (the held-out L2
+    with the probes' noise taken out, :func:`pipeline.validation.above_noise`) when the
+    rows have noisy probes and the baseline has that figure, else ``heldout_geomean``.
+    (At 5 % noise every raw held-out L2 sits near 0.05 whatever the model, so the raw
+    geometric mean moves a few per cent where the errors move twofold.)"""
+    return "heldout_above_noise" if rows[0].get("heldout_above_noise") is not None else "heldout_geomean"
+
+
+def verdict(value: float | None, base: float, raw_change: float) -> str:
+    """"helps" / "hurts" / "no clear change" for a change of ``value`` over ``base``;
+    a value lost in the probe noise (None) is named so, with the raw change beside it."""
+    if value is None:
+        return f"below the probe noise (raw {100 * raw_change:+.0f} %)"
+    change = value / base - 1.0
+    word = "helps" if change < -VERDICT_MARGIN else "hurts" if change > VERDICT_MARGIN else "no clear change"
+    return f"{word} ({100 * change:+.0f} %)"
+
+
 def verdicts(rows: list[dict]) -> None:
-    """"helps" / "hurts" / "no clear change" against the first row (the baseline), by the
-    held-out geometric mean alone."""
-    base = rows[0]["heldout_geomean"]
+    """The verdict of each row against the first (the baseline), by the held-out figure
+    of :func:`judged_by` alone."""
+    key = judged_by(rows)
     rows[0]["verdict"] = "baseline"
     for row in rows[1:]:
-        change = row["heldout_geomean"] / base - 1.0
-        word = "helps" if change < -VERDICT_MARGIN else "hurts" if change > VERDICT_MARGIN else "no clear change"
-        row["verdict"] = f"{word} ({100 * change:+.0f} %)"
+        raw_change = row["heldout_geomean"] / rows[0]["heldout_geomean"] - 1.0
+        row["verdict"] = verdict(row.get(key), rows[0][key], raw_change)
 
 
 def _commit() -> str:
@@ -149,9 +170,11 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         "",
         f"Command: `{command}`",
         "",
-        "**Verdict column decided by `heldout_geomean` only** (geometric mean of the held-out probe L2 "
+        f"**Verdict column decided by `{judged_by(rows)}` only** (geometric mean of the held-out probe L2 "
         "errors of u_x, u_z, eps_s, theta_s: a model trained on 7/8 of the probes, scored on the other "
-        f"1/8; `validation.json`), against the first row, with a margin of {100 * VERDICT_MARGIN:.0f} % "
+        "1/8; `validation.json`" + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
+                                    "pipeline.validation.above_noise" if noise else "")
+        + f"), against the first row, with a margin of {100 * VERDICT_MARGIN:.0f} % "
         "(one seed: the seed-to-seed spread is not measured). The training losses (`final_loss_*`, "
         f"unweighted, mean of the last {FINAL_LOSS_WINDOW} logged steps of the full-probe model) are shown "
         "beside it. The full-field L2 columns (`l2_*`, `scores.json`) are the test-set score against the "
@@ -190,6 +213,10 @@ GROUPS = {
     "noise": "heights8 with 5 % relative probe noise (`--noise 0.05`; the held-out probes are noisy too, "
              "so each held-out L2 carries the noise itself, about 0.05): the end of the data weight's "
              "sigmoid lowered, over the `default` budget's recipe, 24000 iterations.",
+    "noisefinish": "heights8 with 5 % relative probe noise, as `noise`: the finishing stages (SOAP, the "
+                   "float64 L-BFGS finish) each left out, against `fast` without either, 24000 iterations; "
+                   "judged with the probes' own noise taken out of the held-out L2 where the baseline's "
+                   "figure is above that noise (`heldout_above_noise`).",
 }
 
 
@@ -213,9 +240,11 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
     methods = list(tables[splits[0]]) + [m for split in splits[1:] for m in tables[split]
                                          if m not in tables[splits[0]]]
     base = methods[0]
+    key = ("heldout_above_noise" if all(judged_by([tables[split][base]]) == "heldout_above_noise"
+                                        for split in splits if base in tables[split]) else "heldout_geomean")
 
-    def over(method, measured):
-        return validation.geometric_mean({split: tables[split][method]["heldout_geomean"] for split in measured})
+    def over(method, measured, key=key):
+        return validation.geometric_mean({split: tables[split][method].get(key) for split in measured})
 
     def cell(value):
         return "n/a" if value is None else f"{value:.0f}" if value >= 100 else f"{value:.3g}"
@@ -231,18 +260,23 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
             continue
         first = tables[measured[0]][method]
         both = over(method, measured)
-        change = both / over(base, measured) - 1.0
-        each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
-        word = ("baseline" if method == base
-                else "mixed" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
-                else "helps" if change < -VERDICT_MARGIN
-                else "hurts" if change > VERDICT_MARGIN else "no clear change")
-        verdict = word if method == base else f"{word} ({100 * change:+.0f} %)"
-        held = [cell(tables[split][method]["heldout_geomean"]) if method in tables[split] else "not run"
-                for split in splits]
-        lines.append(f"| {method} | " + " | ".join(cell(first.get(key)) for key in
+        if method == base:
+            said = "baseline"
+        elif both is None:
+            raw = over(method, measured, "heldout_geomean") / over(base, measured, "heldout_geomean") - 1.0
+            said = verdict(None, 1.0, raw)
+        else:
+            change = both / over(base, measured) - 1.0
+            each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
+            said = (f"mixed ({100 * change:+.0f} %)" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
+                    else verdict(both, over(base, measured), 0.0))
+        held = [cell(tables[split][method].get(key)) if method in tables[split] else "not run" for split in splits]
+        lines.append(f"| {method} | " + " | ".join(cell(first.get(column)) for column in
                                                     ("wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"))
-                     + " | " + " | ".join(held) + f" | {cell(both)} | {verdict} |")
+                     + " | " + " | ".join(held) + f" | {cell(both)} | {said} |")
+    if key != "heldout_geomean":
+        lines += ["", f"Judged by `{key}`: the held-out L2 with the probes' own noise taken out "
+                      "(pipeline.validation.above_noise)."]
     return lines
 
 

@@ -99,6 +99,34 @@ def geometric_mean(errors: dict[str, float | None]) -> float | None:
     return float(np.exp(np.mean(np.log(values))))
 
 
+def above_noise(errors: dict[str, float | None], noise: float) -> dict[str, float | None]:
+    """The held-out L2 of each quantity with the probes' own noise taken out: the error of
+    the prediction against the true values at the held-out points, estimated from the
+    noisy ones alone.
+
+    With the sampler's relative noise R (m = t (1 + R xi), SPEC section 3; a user's
+    probes state theirs in the ``noise`` attribute), independent of the prediction p at a
+    point the model did not see, E (p - m)^2 = (p - t)^2 + R^2 t^2 and E m^2 = (1 + R^2) t^2,
+    so the measured L2 e and the true one epsilon obey e^2 = (epsilon^2 + R^2) / (1 + R^2):
+    epsilon = sqrt((1 + R^2) e^2 - R^2). At 5 % noise a prediction 1 % off the truth
+    reads e = 0.051, and 2 % off reads 0.054: the raw figures of two recipes differ by
+    a few per cent where their errors differ twofold. The noise term is the same for
+    every model scored on the same held-out probes, so rows compared on one split keep
+    their order; the estimate's own scatter is the noise term's, about R^2 sqrt(2 / n)
+    in epsilon^2 for n points. None where the estimate is not above zero (the error is
+    lost in the noise) or the raw figure is missing; ``errors`` unchanged when R is 0."""
+    if not np.isfinite(noise) or noise < 0.0:
+        raise BadInput(f"probe noise {noise}: must be a finite relative noise >= 0")
+    out = {}
+    for name, error in errors.items():
+        if error is None or not np.isfinite(error):
+            out[name] = None
+            continue
+        square = (1.0 + noise ** 2) * error ** 2 - noise ** 2
+        out[name] = float(np.sqrt(square)) if square > 0.0 else None
+    return out
+
+
 def held_out_points(probes, held_out: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The held-out probes as (points (n, 2) of x, z; {quantity: measured values})."""
     points = np.stack([probes["x"].values[held_out], probes["z"].values[held_out]], axis=1)

@@ -33,6 +33,28 @@ def test_verdict_follows_the_held_out_errors_against_the_full_field(tmp_path):
     assert "decided by `heldout_geomean` only" in md_path.read_text()
 
 
+def test_a_noisy_ablation_is_judged_with_the_probe_noise_taken_out(tmp_path):
+    """At 5 % noise the raw held-out errors of a model 1 % and one 2 % off the truth are
+    0.051 and 0.054: inside the margin raw, twofold apart with the noise taken out."""
+    noise = 0.05
+    rows = []
+    for method, raw in (("fast", 0.054), ("fast+a", 0.051), ("fast+b", 0.0499)):
+        rows.append({**row(method, raw, 0.05), "heldout_above_noise": ablation.validation.geometric_mean(
+            ablation.validation.above_noise({q: raw for q in ablation.validation.QUANTITIES}, noise))})
+    ablation.verdicts(rows)
+    assert rows[1]["verdict"].startswith("helps (-5")
+    assert rows[2]["verdict"] == "below the probe noise (raw -8 %)"
+    _, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", 0,
+                                       "noise", noise)
+    assert "decided by `heldout_above_noise` only" in md_path.read_text()
+    text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
+    assert "| fast+a |" in text and "helps (-5" in text and "below the probe noise (raw -8 %)" in text
+    # noise-free rows have no such figure and keep the raw verdict
+    clean = [row("fast", 0.054, 0.05), row("fast+a", 0.051, 0.05)]
+    ablation.verdicts(clean)
+    assert clean[1]["verdict"] == "no clear change (-6 %)"
+
+
 def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):
     """Split 1 is harder for every row; a row run on split 0 alone is compared with the
     baseline's split 0, not with the baseline's mean over both."""

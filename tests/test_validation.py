@@ -8,6 +8,7 @@ import pytest
 import xarray as xr
 
 from _synthetic_fields import FakeStages
+from cfd.errors import BadInput
 from pipeline import io, stages, validation
 from pipeline.cli import main
 
@@ -56,6 +57,30 @@ def test_held_out_errors_by_hand():
         off[name] = off[name] * 1.1
     errors = validation.held_out_errors(off, probes, held)
     assert all(value == pytest.approx(0.1) for value in errors.values())
+
+
+def test_the_noise_is_taken_out_of_the_held_out_error():
+    """Probes drawn as the sampler draws them (m = t (1 + R xi)) from a known truth: the
+    estimate from the noisy probes alone recovers the prediction's error against the
+    truth, which the raw figure hides under the noise."""
+    rng = np.random.default_rng(3)
+    truth = 0.2 + np.abs(np.sin(np.linspace(0.0, 7.0, 200_000)))
+    noise = 0.05
+    measured = truth * (1.0 + noise * rng.standard_normal(truth.size))
+    for off in (0.01, 0.02, 0.04):
+        predicted = truth * (1.0 + off * rng.standard_normal(truth.size))
+        true_error = validation.relative_rms(predicted, truth)
+        raw = validation.relative_rms(predicted, measured)
+        estimate = validation.above_noise({"u_z": raw}, noise)["u_z"]
+        assert raw > noise
+        assert estimate == pytest.approx(true_error, rel=0.05)
+    # a prediction as good as the truth itself reads, within the scatter, as lost in the noise
+    estimate = validation.above_noise({"u_z": validation.relative_rms(truth, measured)}, noise)["u_z"]
+    assert estimate is None or estimate < 2e-3
+    assert validation.above_noise({"u_z": 0.03, "eps_s": None}, 0.0) == {"u_z": 0.03, "eps_s": None}
+    assert validation.above_noise({"u_z": 0.04}, 0.05) == {"u_z": None}
+    with pytest.raises(BadInput, match="probe noise -0.1"):
+        validation.above_noise({"u_z": 0.04}, -0.1)
 
 
 def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
