@@ -44,7 +44,12 @@ from pipeline import io, report, stages, validation
 VERDICT_MARGIN = 0.10
 COLUMNS = ("method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s",
            "heldout_u_x", "heldout_u_z", "heldout_eps_s", "heldout_theta_s", "heldout_geomean",
-           "heldout_above_noise", "final_loss_physics", "final_loss_data", "verdict")
+           "heldout_above_noise", "heldout_noise_z", "final_loss_physics", "final_loss_data", "verdict")
+#: The columns only noisy rows have (:func:`pipeline.validation.above_noise`, :func:`noise_z`).
+NOISE_COLUMNS = ("heldout_above_noise", "heldout_noise_z")
+#: |z| of :func:`pipeline.validation.paired_change` below which noisy probes cannot tell
+#: a row from the baseline in a quantity (two standard errors of the probe noise).
+NOISE_Z = 2.0
 #: Logged steps averaged for the final training losses (the minibatch losses are noisy).
 FINAL_LOSS_WINDOW = 20
 
@@ -98,7 +103,38 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     if noise:
         row["heldout_above_noise"] = validation.geometric_mean(
             validation.above_noise({q: held[q] for q in validation.QUANTITIES}, noise))
+        row["_held_out"] = held_out_values(case, noise)
     return row
+
+
+def held_out_values(case: stages.Case, noise: float) -> dict:
+    """The validation model's predictions and the measured values at the held-out probes
+    (for :func:`noise_z`), with the noise level they carry."""
+    from pipeline.train_stage import RECONSTRUCTION_FILE
+
+    indices = np.asarray(json.loads(case.validation_path.read_text())["split"]["held_out_indices"], dtype=int)
+    probes = io.open_dataset(case.probes_path)
+    predicted = validation.held_out_predictions(
+        io.open_dataset(case.run_dir / "validation" / RECONSTRUCTION_FILE), probes, indices)
+    return {"indices": indices, "noise": noise, "predicted": predicted,
+            "measured": {q: probes[q].values[indices].astype(np.float64) for q in validation.QUANTITIES}}
+
+
+def noise_z(base: dict, row: dict) -> dict[str, float] | None:
+    """Per quantity, the row's held-out error change over the baseline's in standard
+    errors of the probe noise (:func:`pipeline.validation.paired_change`); None unless
+    both rows hold the same noisy held-out probes."""
+    first, second = base.get("_held_out"), row.get("_held_out")
+    if (first is None or second is None or not np.array_equal(first["indices"], second["indices"])
+            or any(not np.array_equal(first["measured"][q], second["measured"][q]) for q in validation.QUANTITIES)):
+        return None
+    z = {q: validation.paired_change(first["predicted"][q], second["predicted"][q], first["measured"][q],
+                                     first["noise"]) for q in validation.QUANTITIES}
+    return {q: value for q, value in z.items() if value is not None}
+
+
+def z_text(z: dict[str, float]) -> str:
+    return " / ".join(f"{q} {value:+.1f}" for q, value in z.items())
 
 
 def variant_list(base: str, methods: str, combine: list[str]) -> list[tuple[str, ...]]:
@@ -128,14 +164,37 @@ def verdict(value: float | None, base: float, raw_change: float) -> str:
     return f"{word} ({100 * change:+.0f} %)"
 
 
+def noisy_verdict(value: float | None, base: float, raw_change: float, z: dict[str, float]) -> str:
+    """The verdict of a noisy row: its direction from the paired z-scores (:func:`noise_z`:
+    "helps" where some quantity's held-out error fell by more than :data:`NOISE_Z`
+    standard errors of the probe noise and none rose by as much, "hurts" the other way,
+    "mixed" for both, "not resolved" for neither), its size from :func:`verdict`'s figure;
+    a resolved change inside the margin is "no clear change"."""
+    figure = verdict(value, base, raw_change)
+    size = figure[figure.index("(") + 1:-1] if value is not None else f"below the probe noise, raw {100 * raw_change:+.0f} %"
+    better = any(v < -NOISE_Z for v in z.values())
+    worse = any(v > NOISE_Z for v in z.values())
+    if better == worse:
+        return f"{'mixed' if better else 'not resolved by the noisy probes'} ({size})"
+    if figure.startswith("no clear change"):
+        return figure
+    return f"{'helps' if better else 'hurts'} ({size})"
+
+
 def verdicts(rows: list[dict]) -> None:
     """The verdict of each row against the first (the baseline), by the held-out figure
-    of :func:`judged_by` alone."""
+    of :func:`judged_by` alone; for noisy rows whose held-out predictions pair with the
+    baseline's, :func:`noisy_verdict` (column ``heldout_noise_z``)."""
     key = judged_by(rows)
     rows[0]["verdict"] = "baseline"
     for row in rows[1:]:
         raw_change = row["heldout_geomean"] / rows[0]["heldout_geomean"] - 1.0
-        row["verdict"] = verdict(row.get(key), rows[0][key], raw_change)
+        z = noise_z(rows[0], row)
+        if z:
+            row["heldout_noise_z"] = z_text(z)
+            row["verdict"] = noisy_verdict(row.get(key), rows[0][key], raw_change, z)
+        else:
+            row["verdict"] = verdict(row.get(key), rows[0][key], raw_change)
 
 
 def _commit() -> str:
@@ -150,16 +209,17 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
     directory.mkdir(parents=True, exist_ok=True)
     stem = f"ablation_{scene}" + (f"_{label}" if label else "") + (f"_seed{seed}" if seed else "")
     csv_path = directory / f"{stem}.csv"
+    columns = COLUMNS if noise else tuple(c for c in COLUMNS if c not in NOISE_COLUMNS)
     with open(csv_path, "w", newline="") as stream:
-        writer = csv.DictWriter(stream, fieldnames=COLUMNS)
+        writer = csv.DictWriter(stream, fieldnames=columns)
         writer.writeheader()
         for row in rows:
-            writer.writerow({key: row.get(key) for key in COLUMNS})
+            writer.writerow({key: row.get(key) for key in columns})
 
     def cell(value):
         if isinstance(value, float):
             return f"{value:.0f}" if value >= 100 else f"{value:.3g}"
-        return str(value)
+        return "n/a" if value is None else str(value)
 
     lines = [
         f"# Ablation of the PINN methods over the `fast` preset, scene `{scene}`",
@@ -173,7 +233,10 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         f"**Verdict column decided by `{judged_by(rows)}` only** (geometric mean of the held-out probe L2 "
         "errors of u_x, u_z, eps_s, theta_s: a model trained on 7/8 of the probes, scored on the other "
         "1/8; `validation.json`" + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
-                                    "pipeline.validation.above_noise" if noise else "")
+                                    "pipeline.validation.above_noise; with noisy probes the direction of a "
+                                    "verdict also needs some quantity's held-out error to change by more than "
+                                    f"{NOISE_Z:g} standard errors of the probe noise, `heldout_noise_z`, "
+                                    "pipeline.validation.paired_change" if noise else "")
         + f"), against the first row, with a margin of {100 * VERDICT_MARGIN:.0f} % "
         "(one seed: the seed-to-seed spread is not measured). The training losses (`final_loss_*`, "
         f"unweighted, mean of the last {FINAL_LOSS_WINDOW} logged steps of the full-probe model) are shown "
@@ -181,10 +244,10 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         "reference: reported, never used to judge. `--seed` sets the held-out split and the validation "
         "model's seed; the full-probe model (scores.json, `final_loss_*`) is the training stage's, seed 0.",
         "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|" + "---|" * len(COLUMNS),
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
     ]
-    lines += ["| " + " | ".join(cell(row.get(key)) for key in COLUMNS) + " |" for row in rows]
+    lines += ["| " + " | ".join(cell(row.get(key)) for key in columns) + " |" for row in rows]
     md_path = directory / f"{stem}.md"
     md_path.write_text("\n".join(lines) + "\n")
     return csv_path, md_path
@@ -195,7 +258,7 @@ def read_table(path: Path) -> dict[str, dict]:
     rows = {}
     with open(path, newline="") as stream:
         for row in csv.DictReader(stream):
-            rows[row["method"]] = {key: (value if key in ("method", "verdict") else
+            rows[row["method"]] = {key: (value if key in ("method", "verdict", "heldout_noise_z") else
                                          float(value) if value not in ("", None) else None)
                                    for key, value in row.items()}
     return rows
@@ -215,8 +278,9 @@ GROUPS = {
              "sigmoid lowered, over the `default` budget's recipe, 24000 iterations.",
     "noisefinish": "heights8 with 5 % relative probe noise, as `noise`: the finishing stages (SOAP, the "
                    "float64 L-BFGS finish) each left out, against `fast` without either, 24000 iterations; "
-                   "judged with the probes' own noise taken out of the held-out L2 where the baseline's "
-                   "figure is above that noise (`heldout_above_noise`).",
+                   "judged with the probes' own noise taken out of the held-out L2 (`heldout_above_noise`), "
+                   "a direction only where the noisy probes resolve it (`heldout_noise_z`, two standard "
+                   "errors of the probe noise).",
 }
 
 
@@ -270,6 +334,10 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
             each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
             said = (f"mixed ({100 * change:+.0f} %)" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
                     else verdict(both, over(base, measured), 0.0))
+        if method != base and any(str(tables[split][method].get("verdict")).startswith("not resolved")
+                                  for split in measured) and not said.startswith("not resolved"):
+            # a split's noisy probes could not tell this row from the baseline (noise_z)
+            said = f"not resolved by the noisy probes ({said})"
         held = [cell(tables[split][method].get(key)) if method in tables[split] else "not run" for split in splits]
         lines.append(f"| {method} | " + " | ".join(cell(first.get(column)) for column in
                                                     ("wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"))

@@ -72,15 +72,20 @@ def holdout_height(z: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, fl
     return np.flatnonzero(z != height), np.flatnonzero(z == height), height
 
 
-def held_out_errors(reconstruction, probes, held_out: np.ndarray) -> dict[str, float | None]:
-    """L2 relative error (SPEC section 5) of the reconstruction at the held-out probes,
-    read at the cell centre each probe sits on."""
+def held_out_predictions(reconstruction, probes, held_out: np.ndarray) -> dict[str, np.ndarray]:
+    """The reconstruction at the held-out probes, read at the cell centre each probe
+    sits on, per quantity."""
     x, z = reconstruction[io.X].values, reconstruction[io.Z].values
     px, pz = probes["x"].values[held_out], probes["z"].values[held_out]
     columns = np.abs(x[None, :] - px[:, None]).argmin(axis=1)
     rows = np.abs(z[None, :] - pz[:, None]).argmin(axis=1)
-    return {name: relative_rms(reconstruction[name].values[rows, columns], probes[name].values[held_out])
-            for name in QUANTITIES}
+    return {name: np.asarray(reconstruction[name].values[rows, columns], dtype=np.float64) for name in QUANTITIES}
+
+
+def held_out_errors(reconstruction, probes, held_out: np.ndarray) -> dict[str, float | None]:
+    """L2 relative error (SPEC section 5) of the reconstruction at the held-out probes."""
+    predicted = held_out_predictions(reconstruction, probes, held_out)
+    return {name: relative_rms(predicted[name], probes[name].values[held_out]) for name in QUANTITIES}
 
 
 def relative_rms(predicted: np.ndarray, measured: np.ndarray) -> float | None:
@@ -125,6 +130,26 @@ def above_noise(errors: dict[str, float | None], noise: float) -> dict[str, floa
         square = (1.0 + noise ** 2) * error ** 2 - noise ** 2
         out[name] = float(np.sqrt(square)) if square > 0.0 else None
     return out
+
+
+def paired_change(first: np.ndarray, second: np.ndarray, measured: np.ndarray, noise: float) -> float | None:
+    """How far the second model's held-out error is from the first's on the same noisy
+    probes, in standard errors of the probe noise: z = d / se with d the change of the
+    squared L2 relative error, (sum (b - m)^2 - sum (a - m)^2) / sum m^2.
+
+    Per point (b - m)^2 - (a - m)^2 = (b - a)(a + b - 2 t) - 2 (b - a)(m - t): the first
+    part is the change against the truth, the second the noise's, with m - t = R t xi
+    (:func:`above_noise`) and so a variance of 4 R^2 (b - a)^2 t^2 (t^2 estimated by
+    m^2 / (1 + R^2)). The noise's own size R^2 t^2 cancels between the two models: |z|
+    below 2 says the probes cannot tell them apart, whatever the raw figures read. None
+    without noise or where the two predictions agree."""
+    first, second, measured = (np.asarray(v, dtype=np.float64) for v in (first, second, measured))
+    scale = float(np.sum(measured ** 2))
+    if noise <= 0.0 or scale == 0.0:
+        return None
+    change = float(np.sum((second - measured) ** 2) - np.sum((first - measured) ** 2)) / scale
+    spread = 2.0 * noise * float(np.sqrt(np.sum((second - first) ** 2 * measured ** 2 / (1.0 + noise ** 2)))) / scale
+    return None if spread == 0.0 else change / spread
 
 
 def held_out_points(probes, held_out: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:

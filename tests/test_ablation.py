@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 
+import numpy as np
 import pytest
 
 from cfd.scene import load_scene
@@ -44,6 +45,7 @@ def test_a_noisy_ablation_is_judged_with_the_probe_noise_taken_out(tmp_path):
     ablation.verdicts(rows)
     assert rows[1]["verdict"].startswith("helps (-5")
     assert rows[2]["verdict"] == "below the probe noise (raw -8 %)"
+    assert "heldout_noise_z" not in rows[1]   # no held-out predictions: nothing to pair
     _, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", 0,
                                        "noise", noise)
     assert "decided by `heldout_above_noise` only" in md_path.read_text()
@@ -53,6 +55,47 @@ def test_a_noisy_ablation_is_judged_with_the_probe_noise_taken_out(tmp_path):
     clean = [row("fast", 0.054, 0.05), row("fast+a", 0.051, 0.05)]
     ablation.verdicts(clean)
     assert clean[1]["verdict"] == "no clear change (-6 %)"
+
+
+def test_a_noisy_verdict_stands_only_where_the_probes_resolve_the_change(tmp_path):
+    """Both rows read 'helps' by the figure with the noise taken out; only the one whose
+    held-out change exceeds two standard errors of the probe noise keeps it."""
+    rng = np.random.default_rng(1)
+    n, noise = 80, 0.05
+    truth = 0.2 + np.abs(np.sin(np.linspace(0.0, 7.0, n)))
+    measured = truth * (1.0 + noise * rng.standard_normal(n))
+    quantities = ablation.validation.QUANTITIES
+
+    def noisy_row(method, off):
+        predicted = truth * (1.0 + off * rng.standard_normal(n))
+        raw = ablation.validation.relative_rms(predicted, measured)
+        out = row(method, raw, 0.05)
+        out["heldout_above_noise"] = ablation.validation.geometric_mean(
+            ablation.validation.above_noise({q: raw for q in quantities}, noise))
+        out["_held_out"] = {"indices": np.arange(n), "noise": noise, "predicted": {q: predicted for q in quantities},
+                            "measured": {q: measured for q in quantities}}
+        return out
+
+    rows = [noisy_row("fast", 0.06), noisy_row("fast+a", 0.01), noisy_row("fast+b", 0.055)]
+    base_estimate = rows[0]["heldout_above_noise"]
+    rows[2]["heldout_above_noise"] = 0.85 * base_estimate   # 'helps' by the figure, as a scatter would make it
+    ablation.verdicts(rows)
+    z_a = ablation.noise_z(rows[0], rows[1])
+    z_b = ablation.noise_z(rows[0], rows[2])
+    assert all(value < -ablation.NOISE_Z for value in z_a.values())
+    assert all(abs(value) < ablation.NOISE_Z for value in z_b.values())
+    assert rows[1]["verdict"].startswith("helps (below the probe noise, raw")   # better than the noise shows
+    assert rows[2]["verdict"] == "not resolved by the noisy probes (-15 %)"
+    csv_path, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10,
+                                              "heights8", 0, "noise", noise)
+    table = ablation.read_table(csv_path)
+    assert table["fast+a"]["heldout_noise_z"] == ablation.z_text(z_a)
+    assert "| heldout_noise_z |" in md_path.read_text()
+    text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
+    assert "not resolved by the noisy probes" in text.split("| fast+b |")[1].splitlines()[0]
+    # a noise-free table has no noise columns
+    clean_csv, _ = ablation.write_tables([row("fast", 0.1, 0.1)], tmp_path, "clean", "c", 10, "heights8", 0)
+    assert "heldout_noise_z" not in clean_csv.read_text()
 
 
 def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):

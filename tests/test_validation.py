@@ -83,6 +83,26 @@ def test_the_noise_is_taken_out_of_the_held_out_error():
         validation.above_noise({"u_z": 0.04}, -0.1)
 
 
+def test_the_paired_change_is_in_standard_errors_of_the_probe_noise():
+    """Two fixed predictions, 2 % and 1 % off a known truth, scored on many noise draws
+    of the same 400 probes: the z-score scatters by 1 about the change against the truth
+    over its standard error; without noise there is none."""
+    rng = np.random.default_rng(0)
+    n, noise = 400, 0.05
+    truth = 0.2 + np.abs(np.sin(np.linspace(0.0, 7.0, n)))
+    first = truth * (1.0 + 0.02 * rng.standard_normal(n))
+    second = truth * (1.0 + 0.01 * rng.standard_normal(n))
+    z = np.array([validation.paired_change(first, second, truth * (1.0 + noise * rng.standard_normal(n)), noise)
+                  for _ in range(1000)])
+    spread = 2.0 * noise * np.sqrt(np.sum((second - first) ** 2 * truth ** 2)) / np.sum(truth ** 2)
+    expected = (np.sum((second - truth) ** 2) - np.sum((first - truth) ** 2)) / np.sum(truth ** 2) / spread
+    assert expected < -2.0
+    assert z.mean() == pytest.approx(expected, abs=0.15)
+    assert z.std() == pytest.approx(1.0, abs=0.1)
+    assert validation.paired_change(first, second, truth, 0.0) is None
+    assert validation.paired_change(first, first, truth, noise) is None
+
+
 def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
     from pinn import training
 
