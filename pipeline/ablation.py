@@ -334,18 +334,34 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
             each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
             said = (f"mixed ({100 * change:+.0f} %)" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
                     else verdict(both, over(base, measured), 0.0))
-        if method != base and any(str(tables[split][method].get("verdict")).startswith("not resolved")
-                                  for split in measured) and not said.startswith("not resolved"):
-            # a split's noisy probes could not tell this row from the baseline (noise_z)
-            said = f"not resolved by the noisy probes ({said})"
+        z = combined_z([tables[split][method].get("heldout_noise_z") for split in measured])
+        if method != base and z:
+            # noisy splits: the direction from their z-scores, combined
+            raw = over(method, measured, "heldout_geomean") / over(base, measured, "heldout_geomean") - 1.0
+            said = noisy_verdict(both, over(base, measured), raw, z)
+            said = said[:-1] + f"; z {z_text(z)})"
         held = [cell(tables[split][method].get(key)) if method in tables[split] else "not run" for split in splits]
         lines.append(f"| {method} | " + " | ".join(cell(first.get(column)) for column in
                                                     ("wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"))
                      + " | " + " | ".join(held) + f" | {cell(both)} | {said} |")
     if key != "heldout_geomean":
         lines += ["", f"Judged by `{key}`: the held-out L2 with the probes' own noise taken out "
-                      "(pipeline.validation.above_noise)."]
+                      "(pipeline.validation.above_noise); a direction only where the noisy probes resolve it: "
+                      f"some quantity's z beyond {NOISE_Z:g} (pipeline.validation.paired_change, the splits' "
+                      "z-scores combined as sum / sqrt(splits), each split an independent noise draw)."]
     return lines
+
+
+def combined_z(texts: list[str | None]) -> dict[str, float] | None:
+    """Stouffer's combination, sum z / sqrt(k), of the splits' ``heldout_noise_z``
+    (:func:`z_text`) per quantity; None unless every split has one. The splits draw
+    their probe noise and their held-out points independently (``--seed``)."""
+    if not texts or any(not text for text in texts):
+        return None
+    per_split = [{name: float(value) for name, value in (part.split() for part in text.split(" / "))}
+                 for text in texts]
+    names = [name for name in per_split[0] if all(name in z for z in per_split)]
+    return {name: sum(z[name] for z in per_split) / len(per_split) ** 0.5 for name in names}
 
 
 def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path:

@@ -92,7 +92,11 @@ def test_a_noisy_verdict_stands_only_where_the_probes_resolve_the_change(tmp_pat
     assert table["fast+a"]["heldout_noise_z"] == ablation.z_text(z_a)
     assert "| heldout_noise_z |" in md_path.read_text()
     text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
-    assert "not resolved by the noisy probes" in text.split("| fast+b |")[1].splitlines()[0]
+    assert "not resolved by the noisy probes (-15 %; z u_x" in text.split("| fast+b |")[1].splitlines()[0]
+    # two splits, each short of 2 standard errors, resolve the change together
+    assert ablation.combined_z(["u_x -1.5 / u_z +0.5", "u_x -1.5 / u_z -0.5"]) == pytest.approx(
+        {"u_x": -3.0 / 2 ** 0.5, "u_z": 0.0})
+    assert ablation.combined_z(["u_x -1.5", None]) is None
     # a noise-free table has no noise columns
     clean_csv, _ = ablation.write_tables([row("fast", 0.1, 0.1)], tmp_path, "clean", "c", 10, "heights8", 0)
     assert "heldout_noise_z" not in clean_csv.read_text()
