@@ -44,7 +44,7 @@ from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
 from pinn.residuals import EQUATIONS, autograd_residuals, jet_residuals, residual_scales
 from pinn.sampling import CollocationSampler
-from pinn.weighting import GradientNormBalance
+from pinn.weighting import DiscrepancyControl, GradientNormBalance
 
 PHYSICS_TERMS = tuple(f"loss_{equation}" for equation in EQUATIONS)
 DATA_TERMS = ("loss_data_u_x", "loss_data_u_z", "loss_data_eps_s", "loss_data_theta_s")
@@ -114,6 +114,11 @@ class Preset:
     * ``residual_scaling``: "global" (paper: each equation's residual over one scale of
       the scene, :func:`pinn.residuals.residual_scales`) or "local", each point's residual
       also over the size of its own equation's terms there (:func:`locally_scaled`).
+    * ``data_discrepancy``: for probes that state their noise (``probes.nc``'s ``noise``),
+      each data term's weight is lowered, every ``discrepancy_every`` physics steps, while
+      the term fits the probes closer than that noise would let the true field fit them
+      (:class:`pinn.weighting.DiscrepancyControl`, :func:`noise_floors`); noise-free probes
+      keep the sigmoid weights bit for bit.
     """
 
     name: str
@@ -143,6 +148,8 @@ class Preset:
     rad_k: float = 1.0
     rad_c: float = 1.0
     residual_scaling: str = "global"
+    data_discrepancy: bool = False
+    discrepancy_every: int = 250
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -158,7 +165,7 @@ class Preset:
 #: Preset fields added after runs were first recorded (see :meth:`Budget.settings`).
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
-                     "residual_scaling")
+                     "residual_scaling", "data_discrepancy", "discrepancy_every")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -226,6 +233,8 @@ METHOD_VARIANTS = {
     # residuals fell (z-momentum 71 % -> 59 %, energy 59 % -> 46 %) and the full field got
     # worse (u_z 0.29 -> 0.37, eps_s 0.34 -> 0.56)
     "localres": {"residual_scaling": "local"},
+    # for noisy probes: no data term fitted below the probes' own noise (Morozov)
+    "discrepancy": {"data_discrepancy": True},
 }
 
 
@@ -392,20 +401,22 @@ class TrainingProblem:
     collocation: torch.Tensor
     probe_points: torch.Tensor
     probe_values: torch.Tensor
+    #: The probes' stated relative noise R (m = t (1 + R xi), SPEC section 3); 0: exact.
+    probe_noise: float = 0.0
 
     @classmethod
     def from_arrays(cls, scene: Scene, collocation: np.ndarray, probe_points: np.ndarray,
                     probe_values: np.ndarray, dtype: torch.dtype = torch.float32,
-                    device: str | torch.device = "cpu") -> "TrainingProblem":
+                    device: str | torch.device = "cpu", probe_noise: float = 0.0) -> "TrainingProblem":
         def tensor(array):
             return torch.as_tensor(np.asarray(array, dtype=np.float64), dtype=dtype, device=device)
 
-        return cls(scene, tensor(collocation), tensor(probe_points), tensor(probe_values))
+        return cls(scene, tensor(collocation), tensor(probe_points), tensor(probe_values), float(probe_noise))
 
     def to(self, dtype: torch.dtype) -> "TrainingProblem":
         """The same problem with its tensors in ``dtype``."""
         return TrainingProblem(self.scene, self.collocation.to(dtype), self.probe_points.to(dtype),
-                               self.probe_values.to(dtype))
+                               self.probe_values.to(dtype), self.probe_noise)
 
     @property
     def temperature_weight(self) -> torch.Tensor:
@@ -484,6 +495,22 @@ def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torc
     return parts
 
 
+def noise_floors(problem: TrainingProblem) -> dict[str, float]:
+    """Each data term of :func:`data_losses` as the true field would read it against the
+    probes, in expectation over their noise: with m = t (1 + R xi), (t - m)^2 = R^2 t^2 xi^2,
+    and t^2 is estimated by m^2 / (1 + R^2). Per term, with the term's own weights:
+    R^2 / (1 + R^2) mean(m^2) / u0^2 for the velocities, R^2 / (1 + R^2) mean(m^2) for
+    eps_s, and R^2 / (1 + R^2) mean(lambda_Th m^2) / u0^4 for theta_s (lambda_Th = u0^2 / m:
+    R^2 / (1 + R^2) mean(m) / u0^2). All zero for exact probes."""
+    noise = problem.probe_noise
+    u0 = problem.scene.inlet.u_z
+    values = problem.probe_values.detach().double()
+    share = noise ** 2 / (1.0 + noise ** 2)
+    weights = (1.0 / u0 ** 2, 1.0 / u0 ** 2, 1.0, problem.temperature_weight.detach().double() / u0 ** 4)
+    return {name: float(share * (weight * values[:, k] ** 2).mean())
+            for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+
+
 def loss_terms(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
                residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
     """The physics terms at ``points`` and the data terms at the probes (no weights)."""
@@ -549,9 +576,44 @@ class BalancedWeighting:
         self.balance.load_state_dict(state)
 
 
+class DiscrepancyWeighting(SigmoidWeighting):
+    """The paper's sigmoid w_data, with each data term scaled by its factor of
+    :class:`pinn.weighting.DiscrepancyControl`: ``loss`` = (1 - w_data) sum(L_phys) +
+    w_data sum_i factor_i L_data_i. The factors follow the Adam steps' data terms (the
+    L-BFGS polish passes no points and keeps them, so that its objective stays fixed).
+    Recorded as ``discrepancy_<field>`` in the history's log."""
+
+    def __init__(self, schedule: DynamicWeight, control: DiscrepancyControl):
+        super().__init__(schedule)
+        self.control = control
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        if points is not None:
+            self.control.observe(terms)
+        w_data = self.schedule.data_weight(step, total)
+        physics = sum(terms[name] for name in PHYSICS_TERMS)
+        return {**terms, "loss": (1.0 - w_data) * physics + w_data * self.control.total(terms)}, w_data
+
+    def log_entries(self) -> dict[str, float]:
+        return {f"discrepancy_{name.removeprefix('loss_data_')}": factor
+                for name, factor in self.control.factors.items()}
+
+    def state_dict(self) -> dict:
+        return self.control.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.control.load_state_dict(state)
+
+
 def make_weighting(preset: Preset, model: GranularPINN, problem: "TrainingProblem", total: int):
     """The loss weighting the preset names (``loss_balance``) for a run of ``total`` steps."""
+    if preset.data_discrepancy and preset.loss_balance != "sigmoid":
+        raise ValueError(f"preset {preset.name}: the discrepancy control scales the sigmoid weighting's data "
+                         f"terms; it does not combine with loss_balance={preset.loss_balance!r}")
     if preset.loss_balance == "sigmoid":
+        if preset.data_discrepancy and problem.probe_noise > 0.0:
+            return DiscrepancyWeighting(preset.weight, DiscrepancyControl(noise_floors(problem),
+                                                                          every=preset.discrepancy_every))
         return SigmoidWeighting(preset.weight)
     if preset.loss_balance == "gradient_norm":
         if total - min(preset.polish_iterations, total) <= preset.data_warmup:

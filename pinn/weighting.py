@@ -84,3 +84,63 @@ class GradientNormBalance:
     def load_state_dict(self, state: dict) -> None:
         weights = state.get("weights") or {}
         self.weights = {name: float(weights[name]) for name in self.names} if weights else None
+
+
+class DiscrepancyControl:
+    """Per-term data weights that keep each data term from fitting the probes closer than
+    their own noise allows: Morozov's discrepancy principle (Morozov, "On the solution of
+    functional equations by the method of regularization", Soviet Math. Dokl. 7 (1966)
+    414), the classical rule for the weight of a noisy misfit against a regulariser,
+    here against the physics.
+
+    At the true field a data term reads, in expectation, its noise ``floors[name]`` (the
+    misfit that the probes' stated noise alone gives, :func:`noise_floors`). A term
+    below its floor is fitting noise, so its factor falls; it never rises above 1, the
+    recipe's own weight, so noise-free or well-fitted terms keep the recipe. Every
+    ``every`` steps each factor is multiplied by (L / floor)^``power`` from a moving
+    average of the term (factor ``alpha``), held in [``smallest``, 1]. ``power`` 0.5
+    corrects half the logarithmic gap per update, so that the misfit, which answers the
+    weight with a lag of many steps, is approached rather than overshot. The factors are
+    numbers, not tensors of the graph."""
+
+    def __init__(self, floors: dict[str, float], every: int = 250, alpha: float = 0.9, power: float = 0.5,
+                 smallest: float = 1e-3):
+        if every < 1:
+            raise ValueError(f"discrepancy control: update interval must be >= 1 step, got {every}")
+        bad = {name: value for name, value in floors.items() if not (math.isfinite(value) and value >= 0.0)}
+        if bad:
+            raise ValueError(f"discrepancy control: noise floors must be finite and >= 0, got {bad}")
+        self.floors = dict(floors)
+        self.every, self.alpha, self.power, self.smallest = int(every), float(alpha), float(power), float(smallest)
+        self.factors = {name: 1.0 for name in floors}
+        self.average: dict[str, float] = {}
+        self.seen = 0
+
+    def observe(self, terms: dict[str, torch.Tensor]) -> None:
+        """Fold one step's data terms into the moving average; every ``every`` observed
+        steps, update the factors of the terms with a positive floor."""
+        for name in self.floors:
+            value = float(terms[name].detach())
+            if math.isfinite(value):
+                old = self.average.get(name)
+                self.average[name] = value if old is None else self.alpha * old + (1.0 - self.alpha) * value
+        self.seen += 1
+        if self.seen % self.every:
+            return
+        for name, floor in self.floors.items():
+            misfit = self.average.get(name)
+            if floor > 0.0 and misfit is not None and misfit > 0.0:
+                factor = self.factors[name] * (misfit / floor) ** self.power
+                self.factors[name] = min(1.0, max(self.smallest, factor))
+
+    def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """sum_i factor_i L_i over the data terms."""
+        return sum(self.factors[name] * terms[name] for name in self.floors)
+
+    def state_dict(self) -> dict:
+        return {"factors": dict(self.factors), "average": dict(self.average), "seen": self.seen}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.factors.update({name: float(value) for name, value in state.get("factors", {}).items()})
+        self.average = {name: float(value) for name, value in state.get("average", {}).items()}
+        self.seen = int(state.get("seen", 0))

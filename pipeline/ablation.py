@@ -276,11 +276,11 @@ GROUPS = {
     "noise": "heights8 with 5 % relative probe noise (`--noise 0.05`; the held-out probes are noisy too, "
              "so each held-out L2 carries the noise itself, about 0.05): the end of the data weight's "
              "sigmoid lowered, over the `default` budget's recipe, 24000 iterations.",
-    "noisefinish": "heights8 with 5 % relative probe noise, as `noise`: the finishing stages (SOAP, the "
-                   "float64 L-BFGS finish) each left out, against `fast` without either, 24000 iterations; "
-                   "judged with the probes' own noise taken out of the held-out L2 (`heldout_above_noise`), "
-                   "a direction only where the noisy probes resolve it (`heldout_noise_z`, two standard "
-                   "errors of the probe noise).",
+    "noisefit": "heights8 with 5 % relative probe noise, as `noise`: the discrepancy principle (no data term "
+                "fitted below the probes' own noise, `discrepancy`) over the `default` budget's recipe, "
+                "24000 iterations; judged with the probes' own noise taken out of the held-out L2 "
+                "(`heldout_above_noise`), a direction only where the noisy probes resolve it "
+                "(`heldout_noise_z`, two standard errors of the probe noise).",
 }
 
 

@@ -185,6 +185,21 @@ def _probe_arrays(probes: xr.Dataset, origin: str) -> tuple[np.ndarray, np.ndarr
     return points, values
 
 
+def probe_noise(probes: xr.Dataset, origin: str) -> float:
+    """The relative noise the probes state (attribute ``noise``, as ``pipeline run sample
+    --noise`` writes it: m = t (1 + R xi)); 0 when they state none."""
+    value = probes.attrs.get("noise", 0.0)
+    try:
+        noise = float(value)
+    except (TypeError, ValueError):
+        raise BadInput(f"{origin}: attribute 'noise' = {value!r} is not a number (the probes' relative "
+                       f"noise R, m = t (1 + R xi))") from None
+    if not np.isfinite(noise) or noise < 0.0:
+        raise BadInput(f"{origin}: attribute 'noise' = {value!r}: the probes' relative noise must be "
+                       f"finite and >= 0")
+    return noise
+
+
 def _probe_label(probes_path: Path | None, default: str) -> str:
     """The probe set's name: the probes file's ``strategy`` attribute when there is one."""
     if probes_path is not None and Path(probes_path).is_file():
@@ -489,7 +504,8 @@ def run_train(
 
     collocation = collocation_points(reference)
     shape = (reference.sizes[io.Z], reference.sizes[io.X])
-    problem = TrainingProblem.from_arrays(scene, collocation, probe_points, probe_values, device=torch_device)
+    problem = TrainingProblem.from_arrays(scene, collocation, probe_points, probe_values, device=torch_device,
+                                          probe_noise=probe_noise(probe_data, probes_origin))
     truth = reference_scored_fields(reference, scene)
     generator = torch.Generator().manual_seed(seed)
     preset = dataclasses.replace(PRESETS[budget.preset], mirror=settings["preset"]["mirror"])

@@ -518,3 +518,73 @@ def test_local_residual_scaling_changes_the_training_and_lowers_its_loss(monkeyp
 def test_an_unknown_residual_scaling_is_named(monkeypatch):
     with pytest.raises(ValueError, match="unknown residual scaling 'pointwise'"):
         run(dataclasses.replace(BASE, name="bad", residual_scaling="pointwise"), monkeypatch)
+
+
+# -- the discrepancy principle for noisy probes --------------------------------------------
+def noisy_problem(noise: float = 0.05, probes: int = 40, seed: int = 0) -> tuple[TrainingProblem, np.ndarray]:
+    """:func:`small_problem` with its probe values drawn as the sampler draws noisy ones,
+    m = t (1 + R xi); also the true values."""
+    exact = small_problem(probes=probes)
+    truth = exact.probe_values.numpy()
+    rng = np.random.default_rng(seed + 1)
+    measured = truth * (1.0 + noise * rng.standard_normal(truth.shape))
+    measured[:, 3] = np.abs(measured[:, 3])
+    problem = TrainingProblem.from_arrays(SCENE, exact.collocation.numpy(), exact.probe_points.numpy(), measured,
+                                          dtype=torch.float64, probe_noise=noise)
+    return problem, truth
+
+
+def test_the_noise_floors_are_what_the_true_field_reads_against_noisy_probes():
+    problem, truth = noisy_problem(probes=20000)
+
+    def true_field(points):
+        return training.Fields(*(torch.as_tensor(truth[:, k]) for k in range(4)))
+
+    read = training.data_losses(true_field, problem)
+    floors = training.noise_floors(problem)
+    for name, floor in floors.items():
+        if name == "loss_data_u_x":       # u_x is 0 in this field: exact, and so is its floor
+            assert floor == 0.0 and float(read[name]) == 0.0
+        else:
+            assert float(read[name]) == pytest.approx(floor, rel=0.05)
+    assert set(training.noise_floors(small_problem()).values()) == {0.0}
+
+
+def test_the_discrepancy_control_lowers_a_term_that_fits_below_its_noise():
+    from pinn.weighting import DiscrepancyControl
+
+    control = DiscrepancyControl({"below": 1.0, "above": 1.0, "exact": 0.0}, every=4, alpha=0.5)
+    terms = {"below": torch.tensor(0.25), "above": torch.tensor(4.0), "exact": torch.tensor(1e-9)}
+    for _ in range(4):
+        control.observe(terms)
+    assert control.factors == {"below": pytest.approx(0.5), "above": 1.0, "exact": 1.0}
+    for _ in range(4 * 20):
+        control.observe(terms)
+    assert control.factors["below"] == pytest.approx(1e-3)    # held at the smallest factor
+    total = control.total(terms)
+    assert float(total) == pytest.approx(1e-3 * 0.25 + 4.0 + 1e-9)
+    with pytest.raises(ValueError, match="noise floors"):
+        DiscrepancyControl({"a": -1.0})
+
+
+def test_discrepancy_training_is_the_recipe_on_exact_probes_and_lowers_noisy_weights(monkeypatch):
+    preset = dataclasses.replace(BASE, name="discrepancy", data_discrepancy=True, discrepancy_every=5)
+    reference, _ = run(BASE, monkeypatch)
+    exact, result = run(preset, monkeypatch)
+    assert same_weights(reference, exact) and "weighting" not in result.state
+    problem, _ = noisy_problem()
+    straight, result = run(preset, monkeypatch, problem=problem)
+    log = result.state["history"]["log"]
+    factors = [key for key in log if key.startswith("discrepancy_")]
+    assert sorted(factors) == ["discrepancy_eps_s", "discrepancy_theta_s", "discrepancy_u_x", "discrepancy_u_z"]
+    assert all(0.0 < value <= 1.0 for key in factors for value in log[key])
+    assert result.state["weighting"]["seen"] > 0
+    # the same noisy run stopped and resumed from its last checkpoint ends on the same weights
+    saved = []
+    run(preset, monkeypatch, problem=problem, stop_after=17, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    resumed = small_model(preset, problem, seed=9)
+    budget = Budget("test", preset.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    assert same_weights(straight, resumed)
+    with pytest.raises(ValueError, match="does not combine"):
+        run(dataclasses.replace(preset, loss_balance="gradient_norm"), monkeypatch, problem=problem)

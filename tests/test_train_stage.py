@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import xarray as xr
 
 from cfd.errors import BadInput
 from cfd.scene import load_scene
@@ -304,3 +305,12 @@ def test_a_finished_model_h5_keeps_no_lbfgs_memory_and_loads_in_its_own_precisio
     model = train_stage.load_model(path, SCENE)
     assert all(torch.equal(value, state["model"][key]) and value.dtype == torch.float64
                for key, value in model.state_dict().items() if key in state["model"])
+
+
+def test_the_probes_stated_noise_is_read_and_a_bad_one_named():
+    probes = xr.Dataset(attrs={"noise": 0.05})
+    assert train_stage.probe_noise(probes, "p.nc") == 0.05
+    assert train_stage.probe_noise(xr.Dataset(), "p.nc") == 0.0
+    for bad in ("loud", -0.1, float("nan")):
+        with pytest.raises(BadInput, match=r"p.nc: attribute 'noise'"):
+            train_stage.probe_noise(xr.Dataset(attrs={"noise": bad}), "p.nc")
