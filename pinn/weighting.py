@@ -94,7 +94,7 @@ class DiscrepancyControl:
     here against the physics.
 
     At the true field a data term reads, in expectation, its noise ``floors[name]`` (the
-    misfit that the probes' stated noise alone gives, :func:`noise_floors`). A term
+    misfit that the probes' stated noise alone gives, :func:`pinn.training.noise_floors`). A term
     below its floor is fitting noise, so its factor falls; it never rises above 1, the
     recipe's own weight, so noise-free or well-fitted terms keep the recipe. Every
     ``every`` steps each factor is multiplied by (L / floor)^``power`` from a moving
