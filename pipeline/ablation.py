@@ -154,30 +154,40 @@ def judged_by(rows) -> str:
     return "heldout_above_noise" if rows[0].get("heldout_above_noise") is not None else "heldout_geomean"
 
 
+def _change(value: float | None, base: float, raw_change: float) -> tuple[float | None, str]:
+    """The relative change of ``value`` over ``base`` and its text; for a value lost in
+    the probe noise (None), no change and the raw change's text."""
+    if value is None:
+        return None, f"below the probe noise, raw {100 * raw_change:+.0f} %"
+    change = value / base - 1.0
+    return change, f"{100 * change:+.0f} %"
+
+
 def verdict(value: float | None, base: float, raw_change: float) -> str:
     """"helps" / "hurts" / "no clear change" for a change of ``value`` over ``base``;
     a value lost in the probe noise (None) is named so, with the raw change beside it."""
-    if value is None:
+    change, size = _change(value, base, raw_change)
+    if change is None:
         return f"below the probe noise (raw {100 * raw_change:+.0f} %)"
-    change = value / base - 1.0
     word = "helps" if change < -VERDICT_MARGIN else "hurts" if change > VERDICT_MARGIN else "no clear change"
-    return f"{word} ({100 * change:+.0f} %)"
+    return f"{word} ({size})"
 
 
-def noisy_verdict(value: float | None, base: float, raw_change: float, z: dict[str, float]) -> str:
+def noisy_verdict(value: float | None, base: float, raw_change: float, z: dict[str, float],
+                  note: str = "") -> str:
     """The verdict of a noisy row: its direction from the paired z-scores (:func:`noise_z`:
     "helps" where some quantity's held-out error fell by more than :data:`NOISE_Z`
     standard errors of the probe noise and none rose by as much, "hurts" the other way,
-    "mixed" for both, "not resolved" for neither), its size from :func:`verdict`'s figure;
-    a resolved change inside the margin is "no clear change"."""
-    figure = verdict(value, base, raw_change)
-    size = figure[figure.index("(") + 1:-1] if value is not None else f"below the probe noise, raw {100 * raw_change:+.0f} %"
+    "mixed" for both, "not resolved" for neither), its size from :func:`_change`, then
+    ``note``; a resolved change inside the margin is "no clear change"."""
+    change, size = _change(value, base, raw_change)
+    size += note
     better = any(v < -NOISE_Z for v in z.values())
     worse = any(v > NOISE_Z for v in z.values())
     if better == worse:
         return f"{'mixed' if better else 'not resolved by the noisy probes'} ({size})"
-    if figure.startswith("no clear change"):
-        return figure
+    if change is not None and abs(change) <= VERDICT_MARGIN:
+        return f"no clear change ({size})"
     return f"{'helps' if better else 'hurts'} ({size})"
 
 
@@ -324,22 +334,20 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
             continue
         first = tables[measured[0]][method]
         both = over(method, measured)
+        raw = over(method, measured, "heldout_geomean") / over(base, measured, "heldout_geomean") - 1.0
+        z = combined_z([tables[split][method].get("heldout_noise_z") for split in measured])
         if method == base:
             said = "baseline"
+        elif z:
+            # noisy splits: the direction from their z-scores, combined
+            said = noisy_verdict(both, over(base, measured), raw, z, note=f"; z {z_text(z)}")
         elif both is None:
-            raw = over(method, measured, "heldout_geomean") / over(base, measured, "heldout_geomean") - 1.0
             said = verdict(None, 1.0, raw)
         else:
             change = both / over(base, measured) - 1.0
             each = [over(method, [split]) / over(base, [split]) - 1.0 for split in measured]
             said = (f"mixed ({100 * change:+.0f} %)" if max(each) > VERDICT_MARGIN and min(each) < -VERDICT_MARGIN
                     else verdict(both, over(base, measured), 0.0))
-        z = combined_z([tables[split][method].get("heldout_noise_z") for split in measured])
-        if method != base and z:
-            # noisy splits: the direction from their z-scores, combined
-            raw = over(method, measured, "heldout_geomean") / over(base, measured, "heldout_geomean") - 1.0
-            said = noisy_verdict(both, over(base, measured), raw, z)
-            said = said[:-1] + f"; z {z_text(z)})"
         held = [cell(tables[split][method].get(key)) if method in tables[split] else "not run" for split in splits]
         lines.append(f"| {method} | " + " | ".join(cell(first.get(column)) for column in
                                                     ("wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s"))
