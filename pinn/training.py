@@ -118,7 +118,9 @@ class Preset:
       each data term's weight is lowered, every ``discrepancy_every`` physics steps, while
       the term fits the probes closer than that noise would let the true field fit them
       (:class:`pinn.weighting.DiscrepancyControl`, :func:`noise_floors`); noise-free probes
-      keep the sigmoid weights bit for bit.
+      keep the sigmoid weights bit for bit. ``discrepancy_band``: how many standard errors
+      of each floor's own scatter (:func:`noise_floor_spreads`) a misfit may lie below or
+      above it and hold its factor (0: the plain rule).
     """
 
     name: str
@@ -150,6 +152,7 @@ class Preset:
     residual_scaling: str = "global"
     data_discrepancy: bool = False
     discrepancy_every: int = 250
+    discrepancy_band: float = 0.0
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -165,7 +168,7 @@ class Preset:
 #: Preset fields added after runs were first recorded (see :meth:`Budget.settings`).
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
-                     "residual_scaling", "data_discrepancy", "discrepancy_every")
+                     "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -233,8 +236,22 @@ METHOD_VARIANTS = {
     # residuals fell (z-momentum 71 % -> 59 %, energy 59 % -> 46 %) and the full field got
     # worse (u_z 0.29 -> 0.37, eps_s 0.34 -> 0.56)
     "localres": {"residual_scaling": "local"},
-    # for noisy probes: no data term fitted below the probes' own noise (Morozov)
+    # for noisy probes: no data term fitted below the probes' own noise (Morozov).
+    # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
+    # held-out probes): pipe, points splits 0 and 1, helps (-16 %; combined z u_x -5.7,
+    # u_z -1.3, eps_s -3.5, theta_s -0.3); pipe_coarse, splits 0 and 1, mixed (theta_s
+    # worse, z +3.6). Its theta_s factor fell to ~0.18 while the recipe's own theta_s
+    # misfit already sat at 0.8-0.9 of its floor, inside the floor's own scatter.
     "discrepancy": {"data_discrepancy": True},
+    # the same, holding a factor while its misfit lies within 2 standard errors of the
+    # floor's own scatter: the ablation's NOISE_Z gate, set before any run of it.
+    # Measured as above: pipe points splits 0 and 1 helps (-16 %; z -5.9 / -1.5 / -3.7 /
+    # -0.4), pipe height split helps (-23 %; z -2.7 / -2.8 / -5.5 / +0.1), pipe_coarse
+    # split 0 helps (z -1.1 / -2.6 / -1.9 / +1.5), pipe_glass (a reference none of this
+    # was chosen on) split 0 helps (-14 %; z -3.3 / -2.0 / -2.7 / -1.3): no quantity worse
+    # beyond two standard errors anywhere. Not in the budgets yet: adopting it remakes
+    # every noisy committed run and study case.
+    "discrepancy2se": {"data_discrepancy": True, "discrepancy_band": 2.0},
 }
 
 
@@ -495,6 +512,16 @@ def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torc
     return parts
 
 
+def _floor_parts(problem: TrainingProblem) -> tuple[float, dict[str, torch.Tensor]]:
+    """R^2 / (1 + R^2) and, per data term, each probe's m^2 with the term's own weight."""
+    noise = problem.probe_noise
+    u0 = problem.scene.inlet.u_z
+    values = problem.probe_values.detach().double()
+    weights = (1.0 / u0 ** 2, 1.0 / u0 ** 2, 1.0, problem.temperature_weight.detach().double() / u0 ** 4)
+    return noise ** 2 / (1.0 + noise ** 2), {name: weight * values[:, k] ** 2
+                                              for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+
+
 def noise_floors(problem: TrainingProblem) -> dict[str, float]:
     """Each data term of :func:`data_losses` as the true field would read it against the
     probes, in expectation over their noise: with m = t (1 + R xi), (t - m)^2 = R^2 t^2 xi^2,
@@ -502,13 +529,19 @@ def noise_floors(problem: TrainingProblem) -> dict[str, float]:
     R^2 / (1 + R^2) mean(m^2) / u0^2 for the velocities, R^2 / (1 + R^2) mean(m^2) for
     eps_s, and R^2 / (1 + R^2) mean(lambda_Th m^2) / u0^4 for theta_s (lambda_Th = u0^2 / m:
     R^2 / (1 + R^2) mean(m) / u0^2). All zero for exact probes."""
-    noise = problem.probe_noise
-    u0 = problem.scene.inlet.u_z
-    values = problem.probe_values.detach().double()
-    share = noise ** 2 / (1.0 + noise ** 2)
-    weights = (1.0 / u0 ** 2, 1.0 / u0 ** 2, 1.0, problem.temperature_weight.detach().double() / u0 ** 4)
-    return {name: float(share * (weight * values[:, k] ** 2).mean())
-            for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+    share, parts = _floor_parts(problem)
+    return {name: float(share * part.mean()) for name, part in parts.items()}
+
+
+def noise_floor_spreads(problem: TrainingProblem) -> dict[str, float]:
+    """The relative standard deviation, over noise draws, of what the true field reads
+    against the probes (the scatter about :func:`noise_floors`): the term is
+    mean_i(c_i xi_i^2) with c_i its probe's share, and var(xi^2) = 2 for the sampler's
+    Gaussian xi, so sqrt(2 sum c_i^2) / sum c_i. A term carried by a few probes (the hot
+    wall probes of theta_s) scatters more. Zero where a term's probes are all zero."""
+    _, parts = _floor_parts(problem)
+    return {name: float((2.0 * (part ** 2).sum()).sqrt() / part.sum()) if float(part.sum()) > 0.0 else 0.0
+            for name, part in parts.items()}
 
 
 def loss_terms(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
@@ -612,8 +645,10 @@ def make_weighting(preset: Preset, model: GranularPINN, problem: "TrainingProble
                          f"terms; it does not combine with loss_balance={preset.loss_balance!r}")
     if preset.loss_balance == "sigmoid":
         if preset.data_discrepancy and problem.probe_noise > 0.0:
+            bands = {name: preset.discrepancy_band * spread for name, spread in noise_floor_spreads(problem).items()}
             return DiscrepancyWeighting(preset.weight, DiscrepancyControl(noise_floors(problem),
-                                                                          every=preset.discrepancy_every))
+                                                                          every=preset.discrepancy_every,
+                                                                          bands=bands))
         return SigmoidWeighting(preset.weight)
     if preset.loss_balance == "gradient_norm":
         if total - min(preset.polish_iterations, total) <= preset.data_warmup:

@@ -101,16 +101,28 @@ class DiscrepancyControl:
     average of the term (factor ``alpha``), held in [``smallest``, 1]. ``power`` 0.5
     corrects half the logarithmic gap per update, so that the misfit, which answers the
     weight with a lag of many steps, is approached rather than overshot. The factors are
-    numbers, not tensors of the graph."""
+    numbers, not tensors of the graph.
+
+    ``bands[name]`` b (relative, default 0) widens the floor to [floor (1 - b), floor
+    (1 + b)]: a misfit inside it holds the factor, one outside is moved towards the
+    nearer edge. The floor is itself a mean over noisy probes, with a relative scatter
+    (:func:`pinn.training.noise_floor_spreads`) within which a misfit below the floor is
+    no evidence of fitting noise; b = 0 is the plain rule, step for step."""
 
     def __init__(self, floors: dict[str, float], every: int = 250, alpha: float = 0.9, power: float = 0.5,
-                 smallest: float = 1e-3):
+                 smallest: float = 1e-3, bands: dict[str, float] | None = None):
         if every < 1:
             raise ValueError(f"discrepancy control: update interval must be >= 1 step, got {every}")
         bad = {name: value for name, value in floors.items() if not (math.isfinite(value) and value >= 0.0)}
         if bad:
             raise ValueError(f"discrepancy control: noise floors must be finite and >= 0, got {bad}")
+        bands = dict(bands or {})
+        bad = {name: value for name, value in bands.items()
+               if name not in floors or not (math.isfinite(value) and value >= 0.0)}
+        if bad:
+            raise ValueError(f"discrepancy control: bands must be finite, >= 0 and name a floor, got {bad}")
         self.floors = dict(floors)
+        self.bands = {name: float(bands.get(name, 0.0)) for name in floors}
         self.every, self.alpha, self.power, self.smallest = int(every), float(alpha), float(power), float(smallest)
         self.factors = {name: 1.0 for name in floors}
         self.average: dict[str, float] = {}
@@ -130,7 +142,13 @@ class DiscrepancyControl:
         for name, floor in self.floors.items():
             misfit = self.average.get(name)
             if floor > 0.0 and misfit is not None and misfit > 0.0:
-                factor = self.factors[name] * (misfit / floor) ** self.power
+                low, high = floor * (1.0 - self.bands[name]), floor * (1.0 + self.bands[name])
+                if misfit < low:
+                    factor = self.factors[name] * (misfit / low) ** self.power
+                elif misfit > high:
+                    factor = self.factors[name] * (misfit / high) ** self.power
+                else:
+                    continue
                 self.factors[name] = min(1.0, max(self.smallest, factor))
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -290,7 +290,12 @@ GROUPS = {
                 "fitted below the probes' own noise, `discrepancy`) over the `default` budget's recipe, "
                 "24000 iterations; judged with the probes' own noise taken out of the held-out L2 "
                 "(`heldout_above_noise`), a direction only where the noisy probes resolve it "
-                "(`heldout_noise_z`, two standard errors of the probe noise).",
+                "(`heldout_noise_z`, two standard errors of the probe noise). `discrepancy2se` holds each "
+                "factor while its misfit lies within two standard errors of the floor's own scatter.",
+    "noisefitheight": "As `noisefit`, judged by the height split (`--split height`: the validation model "
+                      "never sees one interior probe height, and is scored on its noisy probes).",
+    "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
+                 "rows, where measured, are in `noisefit`).",
 }
 
 

@@ -550,6 +550,59 @@ def test_the_noise_floors_are_what_the_true_field_reads_against_noisy_probes():
     assert set(training.noise_floors(small_problem()).values()) == {0.0}
 
 
+def test_the_floor_spreads_are_the_scatter_of_the_true_fields_misfit_over_noise_draws():
+    exact = small_problem(probes=400)
+    truth = exact.probe_values.numpy()
+
+    def true_field(points):
+        return training.Fields(*(torch.as_tensor(truth[:, k]) for k in range(4)))
+
+    reads, spreads = {name: [] for name in training.DATA_TERMS}, []
+    rng = np.random.default_rng(3)
+    for _ in range(400):
+        measured = truth * (1.0 + 0.05 * rng.standard_normal(truth.shape))
+        problem = TrainingProblem.from_arrays(SCENE, exact.collocation.numpy(), exact.probe_points.numpy(),
+                                              measured, dtype=torch.float64, probe_noise=0.05)
+        read = training.data_losses(true_field, problem)
+        for name in reads:
+            reads[name].append(float(read[name]))
+        spreads.append(training.noise_floor_spreads(problem))
+    for name in ("loss_data_u_z", "loss_data_eps_s", "loss_data_theta_s"):
+        scatter = np.std(reads[name]) / np.mean(reads[name])
+        assert np.mean([spread[name] for spread in spreads]) == pytest.approx(scatter, rel=0.15)
+    assert spreads[0]["loss_data_u_x"] == 0.0          # u_x is 0 in this field
+    # one probe carries a term alone: its xi^2 scatters by sqrt(2)
+    assert training.noise_floor_spreads(small_problem(probes=1))["loss_data_u_z"] == pytest.approx(np.sqrt(2.0))
+
+
+def test_a_discrepancy_band_holds_a_factor_inside_it_and_is_the_plain_rule_at_zero():
+    from pinn.weighting import DiscrepancyControl
+
+    floors = {"inside": 1.0, "below": 1.0, "above": 1.0}
+    terms = {"inside": torch.tensor(0.85), "below": torch.tensor(0.4), "above": torch.tensor(2.0)}
+    banded = DiscrepancyControl(floors, every=1, alpha=0.0, bands={"inside": 0.2, "below": 0.2, "above": 0.2})
+    plain = DiscrepancyControl(floors, every=1, alpha=0.0)
+    for _ in range(3):
+        banded.observe(terms)
+        plain.observe(terms)
+    # 0.85 lies in [0.8, 1.2]: held; 0.4 is moved towards 0.8, not towards 1
+    assert banded.factors["inside"] == 1.0 and plain.factors["inside"] == pytest.approx(0.85 ** 1.5)
+    assert banded.factors["below"] == pytest.approx(0.5 ** 1.5)
+    assert plain.factors["below"] == pytest.approx(0.4 ** 1.5) and banded.factors["above"] == 1.0
+    zero = DiscrepancyControl(floors, every=1, alpha=0.0, bands={name: 0.0 for name in floors})
+    for _ in range(3):
+        zero.observe(terms)
+    assert zero.factors == plain.factors
+    with pytest.raises(ValueError, match="bands"):
+        DiscrepancyControl(floors, bands={"elsewhere": 0.1})
+    # the preset's band is in standard errors of each floor's own scatter
+    problem, _ = noisy_problem()
+    preset = dataclasses.replace(BASE, name="banded", data_discrepancy=True, discrepancy_band=2.0)
+    weighting = training.make_weighting(preset, small_model(preset, problem), problem, total=30)
+    spreads = training.noise_floor_spreads(problem)
+    assert weighting.control.bands == {name: pytest.approx(2.0 * spreads[name]) for name in spreads}
+
+
 def test_the_discrepancy_control_lowers_a_term_that_fits_below_its_noise():
     from pinn.weighting import DiscrepancyControl
 
