@@ -247,7 +247,7 @@ METHOD_VARIANTS = {
     # floor's own scatter: the ablation's NOISE_Z gate, set before any run of it.
     # Measured as above: pipe points splits 0 and 1 helps (-16 %; z -5.9 / -1.5 / -3.7 /
     # -0.4), pipe height split helps (-23 %; z -2.7 / -2.8 / -5.5 / +0.1), pipe_coarse
-    # split 0 helps (z -1.1 / -2.6 / -1.9 / +1.5), pipe_glass (a reference none of this
+    # splits 0 and 1 help (z -5.9 / -4.5 / -4.6 / -3.8), pipe_glass (a reference none of this
     # was chosen on) split 0 helps (-14 %; z -3.3 / -2.0 / -2.7 / -1.3): no quantity worse
     # beyond two standard errors anywhere. Not in the budgets yet: adopting it remakes
     # every noisy committed run and study case.
