@@ -83,7 +83,16 @@ def cluster_client(args: argparse.Namespace):
     """(client, cluster or None) for ``--scheduler`` or ``--workers N > 1``; (None, None)
     to run here. LocalCluster workers are processes with one thread each: a training
     sets its own torch threads, the CFD solver pins BLAS to one, and Python threads
-    sharing one process would serialise on the GIL and on torch's thread pool."""
+    sharing one process would serialise on the GIL and on torch's thread pool.
+
+    The workers start without the ``MALLOC_TRIM_THRESHOLD_=65536`` that dask's nanny
+    sets by default (``distributed.nanny.pre-spawn-environ``): with it set, glibc stops
+    adapting its mmap threshold, so every tensor of a training step is mapped and
+    faulted in afresh. Measured with ``pipeline bench pinn --threads 1`` (compiled jets,
+    idle 2-core machine): 43.8 ms a step without it, 78.7 ms with it, which pushed a
+    default-budget training on two workers into the budget's wall-time guard. Workers
+    of a ``--scheduler`` are started by their owner, who should start them so
+    (README, "Studies on a cluster")."""
     if args.workers < 1:
         raise BadInput(f"--workers {args.workers}: must be at least 1")
     if args.scheduler:
@@ -96,9 +105,17 @@ def cluster_client(args: argparse.Namespace):
     if args.workers == 1:
         return None, None
     distributed = _dask()
-    cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=":0")
+    import dask
+
+    with dask.config.set({f"distributed.nanny.pre-spawn-environ.{MALLOC_TRIM}": None}):
+        cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                                           dashboard_address=":0")
     return distributed.Client(cluster), cluster
+
+
+#: The glibc setting dask's nanny gives every worker, which slows a training 1.8x
+#: (:func:`cluster_client`).
+MALLOC_TRIM = "MALLOC_TRIM_THRESHOLD_"
 
 
 def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=()) -> None:

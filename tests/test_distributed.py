@@ -97,3 +97,20 @@ def test_a_worker_killed_mid_task_leaves_no_half_file_and_the_rerun_finishes_it(
     scores = json.loads((run_dir / "scores.json").read_text())
     assert scores["iterations"] == 1500
     assert all(np.isfinite(v) for v in scores["full_field"].values() if v is not None)
+
+
+def test_local_cluster_workers_start_without_dasks_malloc_trim_threshold(monkeypatch):
+    """dask's nanny gives every worker MALLOC_TRIM_THRESHOLD_=65536, under which glibc
+    maps every tensor of a training step afresh (1.8x slower here); the study's own
+    LocalCluster starts its workers without it, leaving dask's other settings alone."""
+    import argparse
+    import os
+
+    monkeypatch.delenv(studies.MALLOC_TRIM, raising=False)
+    client, cluster = studies.cluster_client(argparse.Namespace(workers=2, scheduler=None))
+    try:
+        seen = client.run(lambda: (os.environ.get(studies.MALLOC_TRIM), os.environ.get("OMP_NUM_THREADS")))
+    finally:
+        client.close()
+        cluster.close()
+    assert len(seen) == 2 and set(seen.values()) == {(None, "1")}
