@@ -91,8 +91,8 @@ def cluster_client(args: argparse.Namespace):
     faulted in afresh. Measured with ``pipeline bench pinn --threads 1`` (compiled jets,
     idle 2-core machine): 43.8 ms a step without it, 78.7 ms with it, which pushed a
     default-budget training on two workers into the budget's wall-time guard. Workers
-    of a ``--scheduler`` are started by their owner, who should start them so
-    (README, "Studies on a cluster")."""
+    of a ``--scheduler`` are started by their owner, who should unset it there (the
+    README's note on ``--workers`` says how)."""
     if args.workers < 1:
         raise BadInput(f"--workers {args.workers}: must be at least 1")
     if args.scheduler:
