@@ -1,6 +1,6 @@
 """The convection schemes: the limiters' TVD properties, boundedness across a step,
 second-order accuracy on a smooth profile, the deferred correction in both backends,
-a uniform flow kept exactly, and upwind left bit-identical."""
+a uniform flow kept exactly, and upwind left as it was (to rounding across CPUs)."""
 
 import dataclasses
 
@@ -219,9 +219,12 @@ def _tiny_signature(convection):
 
 def test_upwind_pipe_tiny_is_unchanged():
     """The upwind scheme gives the numbers of the solver before the convection
-    schemes existed, bit for bit."""
+    schemes existed, to rounding: the stored numbers were made on an Intel Xeon, and on
+    an AMD EPYC numpy's SIMD kernels sum in another order, so 11 of the 12 differ there
+    in the last bit (at most 1.0e-15 relative). Any change of the scheme moves them by
+    orders more than the 1e-12 allowed."""
     observed, steps = _tiny_signature("upwind")
-    np.testing.assert_array_equal(observed, UPWIND_TINY_0_2_S)
+    np.testing.assert_allclose(observed, UPWIND_TINY_0_2_S, rtol=1e-12)
     assert steps == UPWIND_TINY_STEPS
 
 

@@ -226,20 +226,25 @@ def test_weight_factorisation_starts_as_the_plain_network_and_trains_its_scales(
 
 
 # -- mirror symmetry ----------------------------------------------------------------------
-def test_mirror_makes_u_x_odd_and_the_rest_even_exactly():
+def test_mirror_makes_u_x_odd_and_the_rest_even_to_rounding():
+    """Symmetric by construction, to the rounding of one batch row against another: a
+    CPU's matrix kernels may round the same input differently at another row of the
+    batch (on an AMD EPYC: values by up to 1.3e-16, x-derivatives of order 0.5 by
+    2.4e-15), so not always bit for bit. A lost symmetry shows at 1e-2."""
     model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(5), mirror=True).double()
     points = torch.tensor([[0.013, 0.2], [0.041, 0.7], [0.0, 0.3]], dtype=torch.float64)
     mirrored = points * torch.tensor([-1.0, 1.0], dtype=torch.float64)
     here, there = model(points), model(mirrored)
-    assert torch.equal(here.u_x, -there.u_x)
-    assert float(here.u_x[2]) == 0.0  # odd: zero on the axis
+    assert float(here.u_x[:2].abs().min()) > 1e-4  # u_x is not zero off the axis...
+    assert torch.allclose(here.u_x, -there.u_x, rtol=0.0, atol=1e-14)
+    assert abs(float(here.u_x[2])) <= 1e-14  # ...and odd: zero on the axis
     for name in ("u_z", "eps_s", "theta_s"):
-        assert torch.equal(getattr(here, name), getattr(there, name))
+        assert torch.allclose(getattr(here, name), getattr(there, name), rtol=1e-12, atol=1e-14)
     jets_here, jets_there = model.forward_jets(points), model.forward_jets(mirrored)
     # d/dx flips the parity: u_z,x odd, u_x,x even; d/dz keeps it
-    assert torch.allclose(jets_here.u_z.parts[1], -jets_there.u_z.parts[1], rtol=1e-12, atol=1e-15)
-    assert torch.allclose(jets_here.u_x.parts[1], jets_there.u_x.parts[1], rtol=1e-12, atol=1e-15)
-    assert torch.allclose(jets_here.u_x.parts[2], -jets_there.u_x.parts[2], rtol=1e-12, atol=1e-15)
+    assert torch.allclose(jets_here.u_z.parts[1], -jets_there.u_z.parts[1], rtol=1e-12, atol=1e-13)
+    assert torch.allclose(jets_here.u_x.parts[1], jets_there.u_x.parts[1], rtol=1e-12, atol=1e-13)
+    assert torch.allclose(jets_here.u_x.parts[2], -jets_there.u_x.parts[2], rtol=1e-12, atol=1e-13)
 
 
 def test_mirror_is_the_average_of_the_network_and_its_reflection():
