@@ -249,8 +249,8 @@ METHOD_VARIANTS = {
     # -0.4), pipe height split helps (-23 %; z -2.7 / -2.8 / -5.5 / +0.1), pipe_coarse
     # splits 0 and 1 help (z -5.9 / -4.5 / -4.6 / -3.8), pipe_glass (a reference none of this
     # was chosen on) split 0 helps (-14 %; z -3.3 / -2.0 / -2.7 / -1.3): no quantity worse
-    # beyond two standard errors anywhere. Not in the budgets yet: adopting it remakes
-    # every noisy committed run and study case.
+    # beyond two standard errors anywhere; pipe_glass split 1 helps too (raw -17 %; z
+    # -1.1 / -3.5 / -3.7 / -2.6). The budgets' recipe for noisy probes (NOISY_RECIPE).
     "discrepancy2se": {"data_discrepancy": True, "discrepancy_band": 2.0},
 }
 
@@ -298,6 +298,13 @@ PRESETS.update({f"fast+{method}": variant_preset("fast", (method,)) for method i
 PRESETS["fast+lbfgs64+soap"] = variant_preset("fast", ("lbfgs64", "soap"))
 #: The recipe of the ``default`` and ``long`` budgets (see the comments above).
 RECIPE = "fast+lbfgs64+soap"
+# Their recipe for probes that state their noise (``pipeline run sample --noise``): the
+# same with the banded discrepancy rule, chosen by noisy held-out probes at 5 % noise
+# (the measurements at ``discrepancy2se`` above: it helped on all seven splits of pipe,
+# pipe_coarse and pipe_glass, and no quantity was resolved worse anywhere). For
+# noise-free probes the rule does nothing, and those runs keep ``RECIPE`` and their keys.
+PRESETS["fast+lbfgs64+soap+discrepancy2se"] = variant_preset("fast", ("lbfgs64", "soap", "discrepancy2se"))
+NOISY_RECIPE = "fast+lbfgs64+soap+discrepancy2se"
 
 
 @dataclass(frozen=True)
@@ -306,7 +313,9 @@ class Budget:
     checkpoints, ``monitor_seconds`` of wall time between accuracy records; ``compile``:
     the loss through ``torch.compile`` (about 2x faster per step on this CPU, for a
     one-off 30-60 s); ``max_wall_s``: a guard that stops the run early (recorded as an
-    event) when the machine is slower than the iteration count was sized for."""
+    event) when the machine is slower than the iteration count was sized for;
+    ``noisy_preset``: the preset instead of ``preset`` for probes that state their noise
+    (:meth:`for_probes`), None for the same preset on every probe set."""
 
     name: str
     preset: str
@@ -317,12 +326,21 @@ class Budget:
     compile: bool = False
     max_wall_s: float | None = None
     residuals: str = "jets"
+    noisy_preset: str | None = None
+
+    def for_probes(self, probe_noise: float) -> "Budget":
+        """The budget as it trains probes of relative noise ``probe_noise``: with
+        ``noisy_preset`` as its preset where the probes are noisy and it has one, and
+        with no ``noisy_preset`` left either way (it has been applied)."""
+        preset = self.noisy_preset if probe_noise > 0.0 and self.noisy_preset else self.preset
+        return dataclasses.replace(self, preset=preset, noisy_preset=None)
 
     def settings(self) -> dict:
         """Everything that determines the result, for provenance and up-to-date checks.
         The preset's fields of :data:`RECORDED_WHEN_SET` appear only when they differ from
         their defaults, so that the runs made before those methods existed keep their keys;
-        likewise the budget's ``residuals`` engine when it is the jets."""
+        likewise the budget's ``residuals`` engine when it is the jets, and its
+        ``noisy_preset`` when it has none (a run's budget is :meth:`for_probes` of it)."""
         preset = asdict(PRESETS[self.preset])
         defaults = {f.name: f.default for f in dataclasses.fields(Preset)}
         for name in RECORDED_WHEN_SET:
@@ -331,6 +349,8 @@ class Budget:
         budget = asdict(self)
         if budget["residuals"] == "jets":
             del budget["residuals"]
+        if budget["noisy_preset"] is None:
+            del budget["noisy_preset"]
         return {"budget": budget, "preset": preset}
 
 
@@ -351,13 +371,13 @@ BUDGETS = {
     # is about 7 h here at this budget and 14 h at ``long``, which stays the choice for
     # one accurate run (``--budget long``).
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
-                      compile=True, max_wall_s=1020.0),
+                      compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
     # Twice the default's steps: one more accurate run (the held-out reading above), and
     # the cost study's point for what more training buys.
     "long": Budget("long", RECIPE, iterations=48000, checkpoint_every=1000, monitor_seconds=60.0,
-                   compile=True, max_wall_s=2400.0),
+                   compile=True, max_wall_s=2400.0, noisy_preset=NOISY_RECIPE),
 }
 
 #: The ways a budget can evaluate the physics residuals (``pipeline study cost``):
@@ -384,8 +404,9 @@ def engine_budget(name: str, engine: str) -> str:
     BUDGETS.setdefault(variant, dataclasses.replace(base, name=variant, **ENGINES[engine]))
     return variant
 # `pipeline run train --budget default+<method>`: the default budget with one method on
+# (over ``fast``, whatever the probes' noise)
 BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], name=f"default+{method}",
-                                                         preset=f"fast+{method}")
+                                                         preset=f"fast+{method}", noisy_preset=None)
                 for method in METHOD_VARIANTS})
 
 
@@ -938,7 +959,8 @@ def train(
     max_failures: int = 8,
     label: str | None = None,
 ) -> TrainingResult:
-    """Train ``model`` on ``problem`` for ``budget.iterations`` steps of ``budget.preset``.
+    """Train ``model`` on ``problem`` for ``budget.iterations`` steps of the budget's
+    preset for these probes (:meth:`Budget.for_probes`).
 
     ``state``: a state from an earlier ``checkpoint`` call to resume from.
     ``checkpoint(state)``: called every ``budget.checkpoint_every`` steps and at the end.
@@ -948,6 +970,7 @@ def train(
     interruption would; the rest of the schedule is unchanged.
     ``label``: what the run's warnings name (its directory; the budget's name if None).
     """
+    budget = budget.for_probes(problem.probe_noise)
     preset = PRESETS[budget.preset]
     total = budget.iterations
     optimizer = make_optimizer(model, preset)

@@ -56,14 +56,15 @@ FINAL_LOSS_WINDOW = 20
 
 def register_budget(methods: tuple[str, ...], iterations: int) -> str:
     """Register (in this process) the budget of one row: ``default`` with ``iterations``,
-    no wall-time guard (every row runs every iteration), the preset ``fast+methods``."""
+    no wall-time guard (every row runs every iteration), the preset ``fast+methods`` for
+    noisy probes too."""
     from pinn import training
 
     preset = training.variant_preset("fast", methods) if methods else training.PRESETS["fast"]
     training.PRESETS.setdefault(preset.name, preset)
     name = f"ablation{iterations}-{preset.name}"
     training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
-                                                 iterations=iterations, max_wall_s=None)
+                                                 iterations=iterations, max_wall_s=None, noisy_preset=None)
     return name
 
 

@@ -358,16 +358,16 @@ def stage_validate(case: Case, budget: str = "default", device: str = "cpu", see
     """``validation.json``: held-out probe errors of a PINN trained on the other probes
     (:mod:`pipeline.validation`; no reference field enters it)."""
     from pipeline import validation
-    from pipeline.train_stage import resolve_budget
+    from pipeline.train_stage import budget_for, resolve_budget
 
     _require(case.reference_path, "cfd")
     _require(case.probes_path, "sample")
-    # the budget's settings (its preset's every value), not only its name: a recipe
-    # changed under the same budget name is another validation
+    # the budget's settings for these probes (its preset's every value), not only its
+    # name: a recipe changed under the same budget name is another validation
     key = io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
                              scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
                              probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
-                             settings=resolve_budget(budget).settings(),
+                             settings=budget_for(resolve_budget(budget), case.probes_path).settings(),
                              **({"split": split} if split != "points" else {}))
     if _recorded_key(case.validation_path) == key:
         say(f"validate  up to date   {case.validation_path}")

@@ -272,10 +272,11 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
     """Everything the result depends on; its hash is the stage's cache key. A preset
     with ``mirror`` keeps it only where the scene and the reference are symmetric
     (:func:`mirror_asymmetry` within :data:`MIRROR_TOLERANCE`); the recorded preset says
-    what was used, and ``mirror_note`` why it was switched off."""
+    what was used, and ``mirror_note`` why it was switched off. The budget is the one it
+    is for these probes (:meth:`Budget.for_probes`: noisy probes may have their own preset)."""
     has_probes_file = probes_path is not None and Path(probes_path).is_file()
     probes = _probe_label(probes_path, probes)
-    chosen = budget.settings()
+    chosen = budget_for(budget, probes_path).settings()
     if chosen["preset"].get("mirror"):
         asymmetry, why = mirror_asymmetry(scene, io.read_field(Path(reference_path)))
         if asymmetry > MIRROR_TOLERANCE:
@@ -292,6 +293,14 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
         "device": device,
         "seed": seed,
     }
+
+
+def budget_for(budget: Budget, probes_path: Path | None) -> Budget:
+    """``budget`` as it trains the probes of ``probes_path`` (:meth:`Budget.for_probes` of
+    the noise they state; probes taken off the reference have none)."""
+    if probes_path is None or not Path(probes_path).is_file():
+        return budget.for_probes(0.0)
+    return budget.for_probes(probe_noise(_read_probes(Path(probes_path)), str(probes_path)))
 
 
 def settings_hash(settings: dict) -> str:
@@ -497,6 +506,8 @@ def run_train(
         probe_data = _probes_from_reference(reference, probes, seed)
         probes_origin = f"{reference_path} ({probes}, taken off the reference)"
     probe_points, probe_values = _probe_arrays(probe_data, probes_origin)
+    noise = probe_noise(probe_data, probes_origin)
+    budget = budget.for_probes(noise)
 
     settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
     digest = settings_hash(settings)
@@ -505,7 +516,7 @@ def run_train(
     collocation = collocation_points(reference)
     shape = (reference.sizes[io.Z], reference.sizes[io.X])
     problem = TrainingProblem.from_arrays(scene, collocation, probe_points, probe_values, device=torch_device,
-                                          probe_noise=probe_noise(probe_data, probes_origin))
+                                          probe_noise=noise)
     truth = reference_scored_fields(reference, scene)
     generator = torch.Generator().manual_seed(seed)
     preset = dataclasses.replace(PRESETS[budget.preset], mirror=settings["preset"]["mirror"])

@@ -646,3 +646,66 @@ def test_discrepancy_training_is_the_recipe_on_exact_probes_and_lowers_noisy_wei
     assert same_weights(straight, resumed)
     with pytest.raises(ValueError, match="does not combine"):
         run(dataclasses.replace(preset, loss_balance="gradient_norm"), monkeypatch, problem=problem)
+
+
+# -- the budgets' own preset for noisy probes ------------------------------------------------
+def test_a_budgets_noisy_preset_trains_noisy_probes_only(monkeypatch):
+    """``noisy_preset`` is what trains probes that state their noise; probes without noise
+    train the budget's preset bit for bit, under the key a budget without it records."""
+    noisy = dataclasses.replace(BASE, name="base+discrepancy", data_discrepancy=True, discrepancy_every=5)
+    monkeypatch.setitem(PRESETS, BASE.name, BASE)
+    monkeypatch.setitem(PRESETS, noisy.name, noisy)
+    both = Budget("test", BASE.name, iterations=30, checkpoint_every=10, monitor_seconds=1e9, log_every=1,
+                  noisy_preset=noisy.name)
+    plain = dataclasses.replace(both, noisy_preset=None)
+    assert both.for_probes(0.0).settings() == plain.settings() and "noisy_preset" not in plain.settings()["budget"]
+    assert both.for_probes(0.05).settings()["preset"]["data_discrepancy"]
+    assert both.for_probes(0.05).for_probes(0.0).preset == noisy.name       # applied once
+    assert "noisy_preset" in both.settings()["budget"]
+
+    def trained(budget, problem):
+        model = small_model(BASE, problem)
+        result = train(model, problem, budget, seed=2, progress=False)
+        return model, result
+
+    exact = small_problem()
+    assert same_weights(trained(both, exact)[0], trained(plain, exact)[0])
+    problem, _ = noisy_problem()
+    with_noisy, result = trained(both, problem)
+    assert "discrepancy_u_z" in result.state["history"]["log"] and result.state["weighting"]["seen"] > 0
+    assert same_weights(with_noisy, trained(dataclasses.replace(plain, preset=noisy.name), problem)[0])
+    assert "weighting" not in trained(plain, problem)[1].state        # the plain sigmoid weights
+
+
+def test_the_budgets_train_noisy_probes_with_the_banded_rule_and_keep_their_recipe_otherwise():
+    for name in ("default", "long"):
+        budget = training.BUDGETS[name]
+        exact, noisy = budget.for_probes(0.0).settings(), budget.for_probes(0.05).settings()
+        assert exact["budget"]["preset"] == training.RECIPE and "data_discrepancy" not in exact["preset"]
+        assert noisy["budget"]["preset"] == training.NOISY_RECIPE
+        assert noisy["preset"]["data_discrepancy"] and noisy["preset"]["discrepancy_band"] == 2.0
+        assert {k: v for k, v in noisy["preset"].items() if not k.startswith("discrepancy_")
+                and k not in ("data_discrepancy", "name")} == {k: v for k, v in exact["preset"].items()
+                                                               if k != "name"}
+    # a one-method budget and an ablation row train their own preset whatever the noise
+    assert training.BUDGETS["default+soap"].for_probes(0.05).preset == "fast+soap"
+    from pipeline.ablation import register_budget
+
+    row = training.BUDGETS[register_budget(("lbfgs64", "soap"), 100)]
+    assert row.for_probes(0.05).preset == "fast+lbfgs64+soap"
+
+
+@pytest.mark.parametrize("run_dir", ["heights8", "heights8_noise0.05"])
+def test_the_committed_runs_were_trained_with_the_budget_their_probes_get_now(run_dir):
+    """The committed headline runs record the budget and preset that the default budget
+    gives their probes now (noise-free: the recipe, under the key it had before noisy
+    probes had their own; 5 % noise: the banded discrepancy rule)."""
+    import json
+    from pathlib import Path
+
+    from pipeline import io, train_stage
+
+    directory = Path(__file__).resolve().parents[1] / "results" / "pipe" / run_dir
+    recorded = json.loads(io.open_dataset(directory / "reconstruction.nc").attrs["settings_json"])
+    now = train_stage.budget_for(training.BUDGETS["default"], directory / "probes.nc").settings()
+    assert {"budget": recorded["budget"], "preset": recorded["preset"]} == now
