@@ -118,11 +118,13 @@ def cluster_client(args: argparse.Namespace):
 MALLOC_TRIM = "MALLOC_TRIM_THRESHOLD_"
 
 
-def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=()) -> None:
+def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=(), on_done=None) -> None:
     """Bring every (strategy, seed, noise) case up to date: here, on a LocalCluster,
-    or on a dask scheduler. ``ready``: the cases already up to date (no pace for them)."""
+    or on a dask scheduler. ``ready``: the cases already up to date (no pace for them);
+    ``on_done(item)``: called here as each case is done."""
     _run_tasks(args, run_one, cases, label=lambda item: _run_name(*item), unpack=True,
-               outcome=lambda item: trained_steps(_member(case, *item), args.budget), ready=ready)
+               outcome=lambda item: trained_steps(_member(case, *item), args.budget), ready=ready,
+               on_done=on_done)
 
 
 def trained_steps(case: stages.Case, budget: str) -> str:
@@ -177,12 +179,12 @@ class StudyPace:
 
 
 def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool = False,
-               outcome=None, ready=()) -> None:
+               outcome=None, ready=(), on_done=None) -> None:
     """``function(args, item)`` (``function(args, *item)`` with ``unpack``) for every
     item: here in turn, or as one dask task each on a LocalCluster (``--workers``) or a
     scheduler (``--scheduler``). A line says when each item is done, with
     ``outcome(item)`` after its label when given, and a :class:`StudyPace` line after
-    each item not in ``ready``. Here, each item's own progress (the training's bar, or
+    each item not in ``ready``, then ``on_done(item)`` when given. Here, each item's own progress (the training's bar, or
     its lines in a log) is on unless ``--quiet``; a worker's stderr is not this log, so
     there it stays off."""
     def call(item):
@@ -195,6 +197,8 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
         line = pace.line(item)
         if line is not None:
             stages.say(line)
+        if on_done is not None:
+            on_done(item)
 
     client, cluster = cluster_client(args)
     if client is None:
@@ -246,7 +250,11 @@ def sparsity(args: argparse.Namespace) -> int:
     long study can be read while it runs: medians then are over the seeds that exist,
     and the table says how many. Either way a case whose run directory holds no scored
     training but whose row in the study's own CSV is still the training it would make
-    (:func:`recorded_runs`) is read from that row, not trained again."""
+    (:func:`recorded_runs`) is read from that row, not trained again. The outputs are
+    rewritten as each case is done, so a study stopped part way (a killed session, a
+    crash) keeps the rows of its finished cases, and a rerun, on this machine or a
+    clone that keeps only the CSV and each run's ``probes.nc`` and ``run.json``, trains
+    only the rest."""
     case = stages.case_from_args(args)
     count = int(getattr(args, "seeds", 1))
     if count < 1:
@@ -266,26 +274,37 @@ def sparsity(args: argparse.Namespace) -> int:
         if not scored and not recorded:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
                            f"under {case.case_dir}; run the study without --tabulate-only")
-    else:
-        run_cases(args, case, [item for item in cases if item not in recorded], ready=scored)
-        scored = [item for item in cases if item not in recorded]
     runs = dict(recorded)
-    full, heights = REGIONS
-    for probes, seed, noise in scored:
-        member = _member(case, probes, seed, noise)
-        scores = json.loads(member.scores_path.read_text())
-        points = io.open_dataset(member.probes_path).sizes[io.PROBE]
-        runs[(probes, seed, noise)] = (points, {
-            full: scores["full_field"], heights: {n: _mean_over_heights(scores, n) for n in SHOWN}},
-            (scores.get("iterations"), scores.get("wall_s")), stages.trained_key(member))
-    runs = {item: runs[item] for item in cases if item in runs}
-    missing = write_sparsity_outputs(case, args.budget, seeds, noises, runs, out, stem, recorded=len(recorded))
+
+    def tabulate() -> list[str]:
+        ordered = {item: runs[item] for item in cases if item in runs}
+        return write_sparsity_outputs(case, args.budget, seeds, noises, ordered, out, stem, recorded=len(recorded))
+
+    def finished(item) -> None:
+        runs[item] = scored_run(_member(case, *item))
+        tabulate()
+
+    if tabulate_only:
+        runs.update({item: scored_run(_member(case, *item)) for item in scored})
+    else:
+        run_cases(args, case, [item for item in cases if item not in recorded], ready=scored, on_done=finished)
+    missing = tabulate()
     if not tabulate_only and stages.scored_runs(case):
         stages.stage_report(case)
     stages.say(f"study     wrote        {out / stem}.md, .csv, .png"
                + (f" ({len(recorded)} of {len(cases)} cases read from its CSV)" if recorded else "")
                + (f" ({len(missing)} of {len(cases)} cases not run yet)" if missing else ""))
     return 0
+
+
+def scored_run(member: stages.Case) -> tuple:
+    """A scored case's entry of the study: (points, {region: {quantity: L2}}, (steps,
+    wall s), training key), from its ``scores.json`` and ``probes.nc``."""
+    full, heights = REGIONS
+    scores = json.loads(member.scores_path.read_text())
+    points = io.open_dataset(member.probes_path).sizes[io.PROBE]
+    return (points, {full: scores["full_field"], heights: {n: _mean_over_heights(scores, n) for n in SHOWN}},
+            (scores.get("iterations"), scores.get("wall_s")), stages.trained_key(member))
 
 
 def recorded_runs(case: stages.Case, args: argparse.Namespace, items, csv_path: Path) -> dict:
@@ -385,7 +404,8 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
                      f"{len(runs)}; the budget's wall-time guard stops a run early on a slower or loaded machine, "
                      f"so these errors are not the budget's): " + ", ".join(short) + "."]
     if missing:
-        markdown += ["", f"Not run yet ({len(missing)} of {len(missing) + len(runs)}; tabulated with `--tabulate-only`): "
+        markdown += ["", f"Not run yet ({len(missing)} of {len(missing) + len(runs)}; tabulated while the study runs, "
+                     f"or with `--tabulate-only`): "
                      + ", ".join(missing) + "."]
     io.write_bytes_atomic(("\n".join(rows) + "\n").encode(), out / f"{stem}.csv")
     io.write_bytes_atomic(("\n".join(markdown) + f"\n\n![L2 by strategy]({stem}.png)\n").encode(),

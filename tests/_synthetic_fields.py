@@ -92,6 +92,7 @@ class FakeStages:
         self.train_progress = []  # each training's progress flag (bar or log lines)
         self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
+        self.interrupt_after = None  # or interrupt the training after this many calls
 
     def run_cfd(self, scene, results, resume, progress):
         from pathlib import Path
@@ -120,7 +121,7 @@ class FakeStages:
         self.train_calls += 1
         self.train_seeds.append(seed)
         self.train_progress.append(progress)
-        if self.interrupt_training:
+        if self.interrupt_training or (self.interrupt_after is not None and self.train_calls > self.interrupt_after):
             raise KeyboardInterrupt
         reference = io.read_field(case.reference_path)
         reconstruction = perturbed(reference)

@@ -599,3 +599,29 @@ def test_code_commit_names_the_running_codes_commit(monkeypatch):
         raise FileNotFoundError("git")
     monkeypatch.setattr(subprocess, "run", no_git)
     assert code_state() == (None, []) and code_commit() == "unknown (not a git checkout)"
+
+
+def test_a_study_stopped_part_way_keeps_the_rows_of_its_finished_cases(tmp_path, fakes, fast_figures, capsys):
+    """The study rewrites its CSV and table as each case is done: stopped in its third
+    training (a killed session), its CSV holds the two finished cases, and a rerun on a
+    clone that keeps only the CSV and each noisy run's probes.nc and run.json trains
+    only the three that had not finished."""
+    out = ["--out", str(tmp_path / "results")]
+    study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
+    fakes.interrupt_after = 2
+    assert main(study) == 130
+    csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
+    rows = csv_path.read_text().splitlines()[1:]
+    assert [row.split(",")[0] for row in rows] == ["heights8", "heights8", "heights6", "heights6"]
+    table = csv_path.with_suffix(".md").read_text()
+    assert "Not run yet (3 of 5" in table and "`heights4_noise0.05`" in table
+    assert "| `heights6` (120 points) | 0.05 | 1 of 1 | full field |" in table
+
+    keep_only_what_git_keeps_of_noisy_runs(tmp_path / "results" / "pipe_tiny")
+    fakes.interrupt_after = None
+    capsys.readouterr()
+    assert main(study) == 0 and fakes.train_calls == 3 + 3
+    assert "(2 of 5 cases read from its CSV)" in capsys.readouterr().out
+    rows = csv_path.read_text().splitlines()[1:]
+    assert {row.split(",")[0] for row in rows} == {"heights8", "heights6", "heights4", "heights2", "random640"}
+    assert "Not run yet" not in csv_path.with_suffix(".md").read_text()
