@@ -284,9 +284,10 @@ def sparsity(args: argparse.Namespace) -> int:
         runs[item] = scored_run(_member(case, *item))
         tabulate()
 
-    if tabulate_only:
-        runs.update({item: scored_run(_member(case, *item)) for item in scored})
-    else:
+    # the cases already scored are in the table from the start (on a cluster they are
+    # done only when the queue reaches them)
+    runs.update({item: scored_run(_member(case, *item)) for item in scored})
+    if not tabulate_only:
         run_cases(args, case, [item for item in cases if item not in recorded], ready=scored, on_done=finished)
     missing = tabulate()
     if not tabulate_only and stages.scored_runs(case):
