@@ -145,7 +145,8 @@ def trained_steps(case: stages.Case, budget: str) -> str:
     guarded = planned.max_wall_s is not None and wall_s >= planned.max_wall_s
     why = f"the budget's {planned.max_wall_s:g} s guard stopped it" if guarded else "it stopped"
     return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
-                   f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine")
+                   f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine "
+                   f"(its row in the study's CSV does not stand for it)")
 
 
 def _short_of_budget(steps: int | None, budget: str) -> bool:
@@ -320,7 +321,9 @@ def recorded_runs(case: stages.Case, args: argparse.Namespace, items, csv_path: 
     from that reference and those probes (:func:`pipeline.stages.training_key`: scene,
     budget, preset, device, seed) has the same key: the study then would train exactly
     the run whose scores the row holds, so a study resumes on a fresh clone or another
-    machine. A row without a key (an older CSV) never stands."""
+    machine. A row without a key (an older CSV) never stands, nor one that trained fewer
+    than the budget's steps (:func:`_short_of_budget`: the guard stopped it on a slow or
+    loaded machine, so its error is not the budget's, and the study trains it again)."""
     import csv
 
     if not (csv_path.is_file() and case.reference_path.is_file()):
@@ -341,7 +344,8 @@ def recorded_runs(case: stages.Case, args: argparse.Namespace, items, csv_path: 
         member = _member(case, *item)
         if entry is None or set(entry[1]) != set(REGIONS) or not stages.is_sampled(member, item[1], item[2]):
             continue
-        if stages.training_key(member, args.budget, args.device, item[1]) == entry[3]:
+        if (stages.training_key(member, args.budget, args.device, item[1]) == entry[3]
+                and not _short_of_budget(entry[2][0], args.budget)):
             standing[item] = entry
     return standing
 

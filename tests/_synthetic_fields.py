@@ -93,6 +93,7 @@ class FakeStages:
         self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
         self.interrupt_after = None  # or interrupt the training after this many calls
+        self.steps = 10  # the steps each training records (the default budget's 24000 for a full one)
 
     def run_cfd(self, scene, results, resume, progress):
         from pathlib import Path
@@ -125,7 +126,8 @@ class FakeStages:
             raise KeyboardInterrupt
         reference = io.read_field(case.reference_path)
         reconstruction = perturbed(reference)
-        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget, seed)})
+        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget, seed),
+                                     "iterations": self.steps})
         io.write_atomic(reconstruction, case.reconstruction_path)
         with h5py.File(case.model_path, "w") as handle:
             history = handle.create_group("history")

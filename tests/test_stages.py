@@ -411,6 +411,7 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     again; a CSV row without a key (an older study) counts for nothing."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0,0.05"]
+    fakes.steps = 24000  # the default budget's, in full
     assert main(study) == 0
     calls = fakes.train_calls
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
@@ -434,6 +435,27 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     csv_path.write_text("\n".join(row.rsplit(",", 1)[0] for row in before.splitlines()) + "\n")
     assert main([*study, "--tabulate-only"]) == 0
     assert "Not run yet (5 of 10" in csv_path.with_suffix(".md").read_text()
+
+
+def test_a_study_row_short_of_its_budget_does_not_stand(tmp_path, fakes, fast_figures, capsys):
+    """A run the wall-time guard stopped short of its budget's steps is named SHORT, and
+    its CSV row does not stand for it: on a clone that keeps only the CSV and the noisy
+    runs' probes.nc and run.json, the study trains the short runs again, and only them."""
+    out = ["--out", str(tmp_path / "results")]
+    study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
+    fakes.steps = 24000
+    assert main(study) == 0
+    csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
+    rows = csv_path.read_text().splitlines()
+    short = [row.replace(",24000,", ",21982,") if row.startswith("heights4,") else row for row in rows]
+    assert short != rows
+    csv_path.write_text("\n".join(short) + "\n")
+    keep_only_what_git_keeps_of_noisy_runs(tmp_path / "results" / "pipe_tiny")
+    calls = fakes.train_calls
+    capsys.readouterr()
+    assert main(study) == 0 and fakes.train_calls == calls + 1
+    assert "(4 of 5 cases read from its CSV)" in capsys.readouterr().out
+    assert csv_path.read_text().splitlines() == rows
 
 
 def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, capsys):
@@ -608,7 +630,7 @@ def test_a_study_stopped_part_way_keeps_the_rows_of_its_finished_cases(tmp_path,
     only the three that had not finished."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
-    fakes.interrupt_after = 2
+    fakes.steps, fakes.interrupt_after = 24000, 2
     assert main(study) == 130
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     rows = csv_path.read_text().splitlines()[1:]
