@@ -257,6 +257,7 @@ def sparsity(args: argparse.Namespace) -> int:
     clone that keeps only the CSV and each run's ``probes.nc`` and ``run.json``, trains
     only the rest."""
     case = stages.case_from_args(args)
+    code = report.code_commit()  # the code this process runs, for every rewrite of the table
     count = int(getattr(args, "seeds", 1))
     if count < 1:
         raise BadInput(f"--seeds {count}: must be at least 1")
@@ -279,7 +280,8 @@ def sparsity(args: argparse.Namespace) -> int:
 
     def tabulate() -> list[str]:
         ordered = {item: runs[item] for item in cases if item in runs}
-        return write_sparsity_outputs(case, args.budget, seeds, noises, ordered, out, stem, recorded=len(recorded))
+        return write_sparsity_outputs(case, args.budget, seeds, noises, ordered, out, stem, recorded=len(recorded),
+                                      code=code)
 
     def finished(item) -> None:
         runs[item] = scored_run(_member(case, *item))
@@ -351,7 +353,7 @@ def recorded_runs(case: stages.Case, args: argparse.Namespace, items, csv_path: 
 
 
 def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noises: list[float],
-                           runs: dict, out: Path, stem: str, recorded: int = 0) -> list[str]:
+                           runs: dict, out: Path, stem: str, recorded: int = 0, code: str | None = None) -> list[str]:
     """``<stem>.csv`` (a row per run and region), ``.md`` (median and min-max over the
     seeds of each strategy and noise level, and the cases not run) and ``.png`` from
     ``runs``: (strategy, seed, noise) -> (probe points, {region: {quantity: L2}},
@@ -359,7 +361,8 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     run, ``recorded`` of them read from the CSV's earlier rows (:func:`recorded_runs`);
     returns the names of those that have not. A run that trained fewer than the budget's
     steps (its wall-time guard stops a run early on a slower or loaded machine) is named
-    under the table: its error is not the budget's."""
+    under the table: its error is not the budget's. ``code``: the code the study runs
+    (:func:`pipeline.report.code_commit` when it started; now if None)."""
     from pinn.training import BUDGETS
 
     rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN) + f",iterations,train_wall_s,{TRAINING_COLUMN}"]
@@ -373,7 +376,7 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
                 f"median over the seeds that have run (column `seeds`; of {len(seeds)}: 0 .. {len(seeds) - 1}), "
                 f"[min, max] when more than one. "
                 f"Noise is relative Gaussian noise on every probe value. Made by `pipeline study sparsity` "
-                f"(code {report.code_commit()}); each run's directory is `<results>/{case.name}/<strategy>"
+                f"(code {code or report.code_commit()}); each run's directory is `<results>/{case.name}/<strategy>"
                 f"[_noise<r>][_seed<s>]/`, its `run.json` saying when and where it trained"
                 + (f"; {recorded} of the {len(runs)} runs are read from this study's CSV: their directories here "
                    f"keep only `probes.nc` and `run.json`, and the training key each row carries is the key "

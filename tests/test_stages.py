@@ -647,3 +647,15 @@ def test_a_study_stopped_part_way_keeps_the_rows_of_its_finished_cases(tmp_path,
     rows = csv_path.read_text().splitlines()[1:]
     assert {row.split(",")[0] for row in rows} == {"heights8", "heights6", "heights4", "heights2", "random640"}
     assert "Not run yet" not in csv_path.with_suffix(".md").read_text()
+
+
+def test_a_study_table_names_the_code_the_study_started_with(tmp_path, fakes, fast_figures, monkeypatch):
+    """A study of hours rewrites its table as each case ends; the code it names is the
+    code its process started with, though the checkout changes under it meanwhile."""
+    from pipeline import report
+
+    states = iter(["abc1234"] + ["def5678, with uncommitted changes in pipeline/studies.py"] * 100)
+    monkeypatch.setattr(report, "code_commit", lambda: next(states))
+    assert main(["study", "sparsity", *TINY, "--out", str(tmp_path / "results")]) == 0
+    table = (tmp_path / "results" / "studies" / "sparsity_pipe_tiny.md").read_text()
+    assert "(code abc1234)" in table and "def5678" not in table
