@@ -185,9 +185,9 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
     item: here in turn, or as one dask task each on a LocalCluster (``--workers``) or a
     scheduler (``--scheduler``). A line says when each item is done, with
     ``outcome(item)`` after its label when given, and a :class:`StudyPace` line after
-    each item not in ``ready``, then ``on_done(item)`` when given. Here, each item's own progress (the training's bar, or
-    its lines in a log) is on unless ``--quiet``; a worker's stderr is not this log, so
-    there it stays off."""
+    each item not in ``ready``, then ``on_done(item)`` when given. Here, each item's own
+    progress (the training's bar, or its lines in a log) is on unless ``--quiet``; a
+    worker's stderr is not this log, so there it stays off."""
     def call(item):
         return (args, *item) if unpack else (args, item)
 
