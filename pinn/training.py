@@ -941,7 +941,7 @@ class PaceWatch:
         return (f"at {1e3 * seconds_per_step:.1f} ms a step (the last {PACE_WINDOW_S:g} s) its {self.total} steps "
                 f"need about {projected:.0f} s: the wall-time limit of {self.limit:g} s will stop it near step "
                 f"{reach}, short of its budget: a step takes longer here than the budget was sized for "
-                f"(`pipeline bench pinn` times one)")
+                f"(`pipeline bench pinn` times one; $GRANULAR_PINN_WALL_GUARD_S sets another limit)")
 
 
 def train(

@@ -129,10 +129,12 @@ def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=(), on_d
 
 def trained_steps(case: stages.Case, budget: str) -> str:
     """What a finished case's training did, for the study's log: its steps and wall
-    time, and a warning when the budget's wall-time guard stopped it short of the
-    budget's steps (a slower or loaded machine): the table names such a run too, but a
-    study of many hours should say so when it happens, not at its end."""
+    time, and a warning when the wall-time guard (:func:`pipeline.train_stage.wall_guard`)
+    stopped it short of the budget's steps (a slower or loaded machine): the table names
+    such a run too, but a study of many hours should say so when it happens, not at its
+    end."""
     from pinn.training import BUDGETS
+    from pipeline import train_stage
 
     scores = json.loads(case.scores_path.read_text())
     steps, wall_s = scores.get("iterations"), scores.get("wall_s")
@@ -142,11 +144,14 @@ def trained_steps(case: stages.Case, budget: str) -> str:
     if not _short_of_budget(steps, budget):
         return text
     planned = BUDGETS[budget]
-    guarded = planned.max_wall_s is not None and wall_s >= planned.max_wall_s
-    why = f"the budget's {planned.max_wall_s:g} s guard stopped it" if guarded else "it stopped"
+    guard = train_stage.wall_guard(planned)
+    guarded = guard is not None and wall_s >= guard
+    whose = "the budget's" if guard == planned.max_wall_s else f"${train_stage.WALL_GUARD_VARIABLE}'s"
+    why = f"{whose} {guard:g} s guard stopped it" if guarded else "it stopped"
     return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
                    f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine "
-                   f"(its row in the study's CSV does not stand for it)")
+                   f"or with a longer ${train_stage.WALL_GUARD_VARIABLE} (its row in the study's CSV does not "
+                   f"stand for it)")
 
 
 def _short_of_budget(steps: int | None, budget: str) -> bool:
@@ -187,10 +192,17 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
     ``outcome(item)`` after its label when given, and a :class:`StudyPace` line after
     each item not in ``ready``, then ``on_done(item)`` when given. Here, each item's own
     progress (the training's bar, or its lines in a log) is on unless ``--quiet``; a
-    worker's stderr is not this log, so there it stays off."""
+    worker's stderr is not this log, so there it stays off.
+
+    The ``ready`` items go first, and on a cluster they are all done before any other is
+    submitted: their up-to-date checks take seconds each, but beside a training they
+    take its CPU, which the wall-time guard counts."""
     def call(item):
         return (args, *item) if unpack else (args, item)
 
+    ready = set(ready)
+    batches = ([item for item in items if item in ready], [item for item in items if item not in ready])
+    items = [*batches[0], *batches[1]]
     pace = StudyPace(items, ready)
 
     def done(item) -> None:
@@ -212,10 +224,11 @@ def _run_tasks(args: argparse.Namespace, function, items, *, label, unpack: bool
     try:
         stages.say(f"study     dask         {len(items)} cases on {client.scheduler.address}; "
                    f"dashboard {client.dashboard_link}")
-        pending = {client.submit(function, *call(item), pure=False): item for item in items}
-        for future in _dask().as_completed(pending):
-            future.result()
-            done(pending[future])
+        for batch in batches:
+            pending = {client.submit(function, *call(item), pure=False): item for item in batch}
+            for future in _dask().as_completed(pending):
+                future.result()
+                done(pending[future])
     finally:
         client.close()
         if cluster is not None:
@@ -285,10 +298,11 @@ def sparsity(args: argparse.Namespace) -> int:
 
     def finished(item) -> None:
         runs[item] = scored_run(_member(case, *item))
-        tabulate()
+        if item not in scored:  # a scored case is in the table from the start
+            tabulate()
 
-    # the cases already scored are in the table from the start (on a cluster they are
-    # done only when the queue reaches them)
+    # the cases already scored are in the table from the start (and are checked before
+    # any training starts: _run_tasks)
     runs.update({item: scored_run(_member(case, *item)) for item in scored})
     if not tabulate_only:
         run_cases(args, case, [item for item in cases if item not in recorded], ready=scored, on_done=finished)

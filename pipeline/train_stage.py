@@ -82,6 +82,41 @@ def resolve_device(device: str) -> torch.device:
     return torch.device("cpu")
 
 
+#: The environment variable that replaces the budgets' wall-time guard on one machine
+#: (:func:`wall_guard`).
+WALL_GUARD_VARIABLE = "GRANULAR_PINN_WALL_GUARD_S"
+
+
+def wall_guard(budget: Budget) -> float | None:
+    """The wall-time guard of a training, in seconds: ``$GRANULAR_PINN_WALL_GUARD_S``
+    when set ("none" for no guard), else the budget's ``max_wall_s``.
+
+    The guard is not part of the training's key: one that does not fire leaves the
+    result as it is, and one that fires leaves the run short of its budget's steps,
+    which the scores and the studies mark (SHORT; such a study row never stands). The
+    variable is for a machine slower than the budgets were sized for: this project's
+    2-core host ran for hours at 2.2x its documented step time (``pipeline bench pinn
+    --threads 1``: 77-89 ms a step against 35.4), where no default-budget training ends
+    inside the budget's 1020 s and a study would train its cases again forever."""
+    text = os.environ.get(WALL_GUARD_VARIABLE, "").strip()
+    if not text:
+        return budget.max_wall_s
+    if text.lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0.0):
+        raise BadInput(f"${WALL_GUARD_VARIABLE}={text!r}: expected a positive number of seconds, or 'none' "
+                       f"for no wall-time guard")
+    return value
+
+
+def _seconds(value: float | None) -> str:
+    return "none" if value is None else f"{value:g} s"
+
+
 def pick_threads(threads: int | None = None) -> int:
     """Torch threads for training: ``threads``, else $GRANULAR_PINN_THREADS, else every
     core when no other process is running on the machine, and one when others are.
@@ -512,6 +547,11 @@ def run_train(
     settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
     digest = settings_hash(settings)
     model_path = out_dir / MODEL_FILE
+    guard = wall_guard(budget)  # after the key, which keeps the budget's own (wall_guard)
+    if guard != budget.max_wall_s:
+        print(f"pipeline: wall-time guard {_seconds(guard)} (${WALL_GUARD_VARIABLE}) instead of the budget's "
+              f"{_seconds(budget.max_wall_s)}", file=sys.stderr)
+        budget = dataclasses.replace(budget, max_wall_s=guard)
 
     collocation = collocation_points(reference)
     shape = (reference.sizes[io.Z], reference.sizes[io.X])

@@ -68,6 +68,17 @@ def test_a_local_cluster_gives_the_sequential_scores(tmp_path, forked_workers, c
     assert csv_path.read_text() == before and not any((run / "model.h5").exists() for run in noisy)
 
 
+def test_on_a_cluster_the_cases_up_to_date_are_done_before_the_rest_is_submitted(tmp_path, forked_workers,
+                                                                                    capsys):
+    common = ["study", "sparsity", *TINY, "--budget", "test", "--out", str(tmp_path / "r"), "--workers", "2"]
+    assert main(common) == 0
+    capsys.readouterr()
+    assert main([*common, "--seeds", "2"]) == 0
+    done = [line.split()[2] for line in capsys.readouterr().out.splitlines() if line.startswith("study     done")]
+    assert len(done) == 10 and set(done[:5]) == {"heights8", "heights6", "heights4", "heights2", "random640"}
+    assert all(name.endswith("_seed1") for name in done[5:])
+
+
 def test_a_worker_killed_mid_task_leaves_no_half_file_and_the_rerun_finishes_it(tmp_path, forked_workers):
     args = build_parser().parse_args(["study", "sparsity", *TINY, "--budget", "slow_test",
                                       "--out", str(tmp_path)])

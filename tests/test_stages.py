@@ -323,6 +323,27 @@ def test_a_study_log_shows_each_case_its_training_progress_and_the_time_left(tmp
     assert len(paces) == 5 and paces[-1].startswith("study     pace         5 of 5 cases to run done in")
 
 
+def test_a_study_brings_its_cases_up_to_date_first_and_tabulates_only_what_trained(tmp_path, fakes, fast_figures,
+                                                                                    monkeypatch, capsys):
+    """The cases already scored are checked before any training starts (beside a
+    training their checks would take its CPU, which the budget's wall-time guard
+    counts), and they are in the table from the start: the table is rewritten once per
+    trained case and once at the end, not once per case."""
+    from pipeline import studies
+
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["study", "sparsity", *TINY, *out]) == 0
+    writes = []
+    write = studies.write_sparsity_outputs
+    monkeypatch.setattr(studies, "write_sparsity_outputs", lambda *a, **k: writes.append(1) or write(*a, **k))
+    capsys.readouterr()
+    assert main(["study", "sparsity", *TINY, *out, "--seeds", "2", "--quiet"]) == 0
+    started = [line.split()[2] for line in capsys.readouterr().out.splitlines() if line.startswith("study     ---")]
+    assert started == ["heights8", "heights6", "heights4", "heights2", "random640",
+                       "heights8_seed1", "heights6_seed1", "heights4_seed1", "heights2_seed1", "random640_seed1"]
+    assert fakes.train_calls == 5 + 5 and len(writes) == 5 + 1
+
+
 def test_the_study_pace_projects_the_cases_left_from_those_done():
     from pipeline.studies import StudyPace
 
@@ -355,8 +376,10 @@ def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noi
     assert (tmp_path / "sparsity.png").read_bytes().startswith(b"\x89PNG")
 
 
-def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path):
+def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path, monkeypatch):
     from pipeline.studies import trained_steps
+
+    monkeypatch.delenv("GRANULAR_PINN_WALL_GUARD_S", raising=False)
 
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights2").with_variant(1, 0.01)
     case.run_dir.mkdir(parents=True)
@@ -366,6 +389,12 @@ def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path
                            "11779 of 24000 steps") and str(case.run_dir) in text
     case.scores_path.write_text(json.dumps({"iterations": 24000, "wall_s": 612.0}))
     assert trained_steps(case, "default") == " (24000 steps, 612 s of training)"
+    # a machine's own guard is named as such, and the advice says how to lengthen it
+    monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "1500")
+    case.scores_path.write_text(json.dumps({"iterations": 20100, "wall_s": 1500.2}))
+    text = trained_steps(case, "default")
+    assert "SHORT: $GRANULAR_PINN_WALL_GUARD_S's 1500 s guard stopped it at 20100 of 24000 steps" in text
+    assert "or with a longer $GRANULAR_PINN_WALL_GUARD_S" in text
 
 
 def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tmp_path, fakes, fast_figures,

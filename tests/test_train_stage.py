@@ -314,3 +314,36 @@ def test_the_probes_stated_noise_is_read_and_a_bad_one_named():
     for bad in ("loud", -0.1, float("nan")):
         with pytest.raises(BadInput, match=r"p.nc: attribute 'noise'"):
             train_stage.probe_noise(xr.Dataset(attrs={"noise": bad}), "p.nc")
+
+
+def test_the_wall_guard_variable_replaces_the_budgets_guard_and_a_bad_one_is_named(monkeypatch):
+    budget = dataclasses.replace(BUDGET, max_wall_s=1020.0)
+    monkeypatch.delenv(train_stage.WALL_GUARD_VARIABLE, raising=False)
+    assert train_stage.wall_guard(budget) == 1020.0
+    for text, guard in (("2400", 2400.0), (" 1.5e3 ", 1500.0), ("none", None), ("None", None)):
+        monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, text)
+        assert train_stage.wall_guard(budget) == guard
+    for text in ("abc", "0", "-60", "inf", "nan"):
+        monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, text)
+        with pytest.raises(BadInput, match=rf"\$GRANULAR_PINN_WALL_GUARD_S='{text}': expected a positive number"):
+            train_stage.wall_guard(budget)
+
+
+def test_a_wall_guard_from_the_environment_stops_the_run_and_leaves_its_key(reference, tmp_path, monkeypatch,
+                                                                             capsys):
+    """The guard stops a training (recorded as an event, the run short of its steps);
+    the training's key stays the budget's, since a guard that does not fire changes
+    nothing of the result."""
+    monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, "1e-9")
+    path = train_stage.run_train(SCENE, reference, None, tmp_path / "run", budget=BUDGET, progress=False,
+                                 threads=1)
+    assert "wall-time guard 1e-09 s ($GRANULAR_PINN_WALL_GUARD_S) instead of the budget's none" in (
+        capsys.readouterr().err)
+    attrs = io.open_dataset(path).attrs
+    assert attrs["iterations"] < BUDGET.iterations
+    state, _ = train_stage.read_checkpoint(tmp_path / "run" / "model.h5")
+    assert "wall-time limit 1e-09 s reached" in state["history"]["events"]["reason"][0]
+    monkeypatch.delenv(train_stage.WALL_GUARD_VARIABLE)
+    key = train_stage.settings_hash(train_stage.training_settings(SCENE, reference, None, BUDGET, "cpu", 0,
+                                                                  "heights8"))
+    assert attrs["settings_sha256"] == key
