@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import re
+import sys
 import time
 from pathlib import Path
 
@@ -464,6 +465,10 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise SystemExit(f"unknown method(s) {unknown}; known: "
                              f"{', '.join([*METHOD_VARIANTS, *SETTING_VARIANTS])}")
+    if args.split == "points" and any(METHOD_VARIANTS.get(m, {}).get("mirror") for v in variants for m in v):
+        print("ablation: a mirror row judged by the points split predicts many held-out probes from their "
+              "measured twins (pipeline.validation.holdout_mirror_pairs); --split pairs compares it fairly",
+              file=sys.stderr)
     # the runs' directory is this machine's; the table names the commit instead
     command = "python -m pipeline.ablation " + " ".join(
         [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}"]

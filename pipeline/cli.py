@@ -17,7 +17,7 @@ from cfd.errors import BadInput, SolverFailure
 PROBE_SETS = ("heights8", "heights6", "heights4", "heights2", "random640")
 #: --validate's held-out splits (pipeline.validation.SPLITS, kept here so that parsing
 #: the arguments imports nothing heavy)
-VALIDATION_SPLITS = ("points", "height")
+VALIDATION_SPLITS = ("points", "height", "pairs")
 RESULTS = Path("results")
 
 
@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
                        help="also train on the probes less a held-out set and score it -> validation.json: "
                             "points (default) a seeded eighth of the probes, height every probe of one "
-                            "interior height")
+                            "interior height, pairs a seeded eighth of the mirror pairs about x = 0")
 
     score = stages.add_parser("score", help="L2 errors -> scores.json")
     common(score)
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_all.add_argument("--noise", type=float, default=0.0)
     run_all.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
                          help="add the held-out probe validation (validation.json; a second training): "
-                              "points (default) or height, as for run train")
+                              "points (default), height or pairs, as for run train")
 
     check = commands.add_parser("check", help="validate an external field file")
     check.add_argument("file", type=Path)

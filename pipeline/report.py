@@ -189,8 +189,9 @@ def validation_lines(probes: str, scores: dict, validation: dict | None) -> list
         lines.append("")
     if validation is not None:
         split, held = validation["split"], validation["held_out_l2"]
-        where = (f" (every probe at z = {split['height_m']:.5g} m)" if split.get("kind") == "height"
-                 else " (a seeded eighth of the points)")
+        where = {"height": f" (every probe at z = {split.get('height_m', float('nan')):.5g} m)",
+                 "pairs": " (a seeded eighth of the mirror pairs about x = 0, both probes of each)"}.get(
+                     split.get("kind"), " (a seeded eighth of the points)")
         lines += [f"Held-out probe validation (`validation.json`): a second PINN trained on {split['fit']} "
                   f"probes, scored at the {split['held_out']} held out{where} (no reference field enters it):", "",
                   "| " + " | ".join(f"`{name}`" for name in held) + " |", "|" + "---|" * len(held),

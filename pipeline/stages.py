@@ -372,7 +372,8 @@ def stage_validate(case: Case, budget: str = "default", device: str = "cpu", see
     if _recorded_key(case.validation_path) == key:
         say(f"validate  up to date   {case.validation_path}")
         return False
-    held = "1/8 of the probes" if split == "points" else "one probe height"
+    held = {"points": "1/8 of the probes", "height": "one probe height",
+            "pairs": "1/8 of the probes' mirror pairs"}.get(split, split)
     say(f"validate  running      budget {budget!r}, {held} held out -> {case.run_dir / 'validation'}")
     result = validation.validate(case.scene, case.reference_path, case.probes_path, case.run_dir, budget=budget,
                                  device=device, seed=seed, probes=case.probes, progress=progress, split=split)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -144,14 +145,36 @@ def trained_steps(case: stages.Case, budget: str) -> str:
     if not _short_of_budget(steps, budget):
         return text
     planned = BUDGETS[budget]
-    guard = train_stage.wall_guard(planned)
-    guarded = guard is not None and wall_s >= guard
+    recorded = recorded_wall_limit(case)
+    guard = recorded if recorded is not None else train_stage.wall_guard(planned)
+    guarded = recorded is not None or (guard is not None and wall_s >= guard)
     whose = "the budget's" if guard == planned.max_wall_s else f"${train_stage.WALL_GUARD_VARIABLE}'s"
     why = f"{whose} {guard:g} s guard stopped it" if guarded else "it stopped"
     return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
                    f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine "
                    f"or with a longer ${train_stage.WALL_GUARD_VARIABLE} (its row in the study's CSV does not "
                    f"stand for it)")
+
+
+def recorded_wall_limit(case: stages.Case) -> float | None:
+    """The wall-time limit that the run's own record (``model.h5``'s events) says stopped
+    it, in seconds; None when it records none (or there is no readable model.h5). Read
+    from the run, not from this machine's ``$GRANULAR_PINN_WALL_GUARD_S``, so that a run
+    stopped under another guard than the one set now is named by the guard it had."""
+    from pipeline import train_stage
+
+    if not case.model_path.is_file():
+        return None
+    try:
+        state, _ = train_stage.read_checkpoint(case.model_path)
+    except BadInput:
+        return None
+    reasons = state.get("history", {}).get("events", {}).get("reason", [])
+    for reason in reversed(list(reasons)):
+        match = re.fullmatch(r"wall-time limit (\S+) s reached", str(reason))
+        if match:
+            return float(match.group(1))
+    return None
 
 
 def _short_of_budget(steps: int | None, budget: str) -> bool:

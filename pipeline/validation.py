@@ -4,7 +4,9 @@ from what a user has (the probes), with no reference field.
 A fixed, seeded eighth of the probe points (:data:`HELD_OUT_FRACTION`; for the
 paper's 640-point cases 80 points, the size of one height) is held out, or with
 ``--validate height`` every probe of one interior supervised height
-(:func:`holdout_height`); a second PINN
+(:func:`holdout_height`), or with ``--validate pairs`` a seeded eighth of the probes'
+mirror pairs about x = 0, both members of each (:func:`holdout_mirror_pairs`: the split
+that judges a mirror-symmetric network fairly); a second PINN
 is trained on the remaining probes with the same scene, budget and seed; its
 prediction at the held-out points is compared with their measured values (noisy
 ones, if the probes are noisy: that is what a user would have). The figure per
@@ -40,9 +42,12 @@ HELD_OUT_FRACTION = 1.0 / 8.0
 SPLIT_SEED_OFFSET = 7919
 QUANTITIES = ("u_x", "u_z", "eps_s", "theta_s")
 VALIDATION_VERSION = 1
-#: How the probes are split (``--validate [points|height]``): a seeded eighth of the
-#: points, or every probe of one supervised height.
-SPLITS = ("points", "height")
+#: How the probes are split (``--validate [points|height|pairs]``): a seeded eighth of
+#: the points, every probe of one supervised height, or a seeded eighth of the mirror pairs.
+SPLITS = ("points", "height", "pairs")
+#: Decimals (of a metre) to which two probes' |x| and z must agree to be mirror twins:
+#: probes sit on cell centres, which a grid symmetric about x = 0 mirrors to rounding.
+MIRROR_DECIMALS = 9
 
 
 def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -55,6 +60,31 @@ def holdout_indices(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     held_out = np.sort(rng.choice(count, size=held, replace=False))
     fit = np.setdiff1d(np.arange(count), held_out)
     return fit, held_out
+
+
+def holdout_mirror_pairs(x: np.ndarray, z: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """(fit, held-out, pairs held out): a seeded round(pairs / 8) (at least one) of the
+    probes' mirror pairs held out, both members of each. A pair is the probes at one
+    height whose x are opposite (to :data:`MIRROR_DECIMALS`); a probe without a twin, or
+    on the axis, is a pair of one.
+
+    Why: the paper's height probes span the whole width, so nearly every probe's mirror
+    twin is a probe too. A mirror-symmetric network (``mirror``) predicts a held-out
+    probe by the fit of its twin, which for a symmetric reference measured the same
+    value: the points split then scores a fit as a prediction, in favour of the mirror
+    (the committed ablations' ``mirror`` rows were judged so). Holding out whole pairs
+    gives every network, mirrored or not, only points it has no measurement of."""
+    keys = np.stack([np.round(np.asarray(z, dtype=float), MIRROR_DECIMALS),
+                     np.round(np.abs(np.asarray(x, dtype=float)), MIRROR_DECIMALS)], axis=1)
+    pairs, member_of = np.unique(keys, axis=0, return_inverse=True)
+    member_of = np.asarray(member_of).reshape(-1)
+    if len(pairs) < 2:
+        raise ValueError(f"{len(pairs)} mirror pair(s) of probes cannot be split into a fit and a held-out set")
+    held = max(1, int(round(len(pairs) * HELD_OUT_FRACTION)))
+    rng = np.random.default_rng(seed + SPLIT_SEED_OFFSET)
+    chosen = rng.choice(len(pairs), size=held, replace=False)
+    inside = np.isin(member_of, chosen)
+    return np.flatnonzero(~inside), np.flatnonzero(inside), held
 
 
 def holdout_height(z: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -182,6 +212,11 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
             fit, held_out = holdout_indices(count, seed)
         except ValueError as error:
             raise BadInput(f"{probes_path}: {error} (--validate needs at least 2 probes)") from None
+    elif split == "pairs":
+        try:
+            fit, held_out, pairs = holdout_mirror_pairs(all_probes["x"].values, all_probes["z"].values, seed)
+        except ValueError as error:
+            raise BadInput(f"{probes_path}: {error} (--validate pairs needs probes at two or more places)") from None
     else:
         raise BadInput(f"--validate {split}: one of {', '.join(SPLITS)}")
     directory = Path(run_dir) / "validation"
@@ -208,7 +243,8 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
         "version": VALIDATION_VERSION,
         "probes": probes,
         "split": {"kind": split, "held_out": int(held_out.size), "fit": int(fit.size),
-                  **({"fraction": HELD_OUT_FRACTION} if split == "points" else {"height_m": height}),
+                  **({"height_m": height} if split == "height" else {"fraction": HELD_OUT_FRACTION}),
+                  **({"pairs_held_out": pairs} if split == "pairs" else {}),
                   "seed": int(seed) + SPLIT_SEED_OFFSET, "held_out_indices": held_out.tolist()},
         "held_out_l2": held_out_errors(reconstruction, all_probes, held_out),
         "budget": budget,

@@ -397,6 +397,30 @@ def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path
     assert "or with a longer $GRANULAR_PINN_WALL_GUARD_S" in text
 
 
+def test_a_short_runs_warning_names_the_guard_its_own_record_names(tmp_path, monkeypatch):
+    """A run stopped under the budget's 1020 s, read back on a machine whose own guard is
+    2400 s, is named by the 1020 s its model.h5 recorded, not by today's setting."""
+    from pipeline.studies import recorded_wall_limit, trained_steps
+    from pipeline.train_stage import write_checkpoint
+
+    monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "2400")
+    case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights4").with_variant(2, 0.01)
+    case.run_dir.mkdir(parents=True)
+    case.scores_path.write_text(json.dumps({"iterations": 23917, "wall_s": 1020.1}))
+    assert recorded_wall_limit(case) is None  # no model.h5: today's guard, which did not fire
+    assert "SHORT: it stopped at 23917 of 24000 steps" in trained_steps(case, "default")
+    events = {"step": [23917], "restored_to": [23917], "learning_rate_factor": [1.0],
+              "reason": ["wall-time limit 1020 s reached"]}
+    write_checkpoint({"history": {"events": events}}, case.model_path, {})
+    assert recorded_wall_limit(case) == 1020.0
+    assert "SHORT: the budget's 1020 s guard stopped it at 23917 of 24000 steps" in trained_steps(case, "default")
+    events = {"step": [9000, 23000], "restored_to": [8000, 23000], "learning_rate_factor": [0.5, 1.0],
+              "reason": ["loss spike: restored", "wall-time limit 2400 s reached"]}
+    write_checkpoint({"history": {"events": events}}, case.model_path, {})
+    case.scores_path.write_text(json.dumps({"iterations": 23000, "wall_s": 2400.3}))
+    assert "SHORT: $GRANULAR_PINN_WALL_GUARD_S's 2400 s guard stopped it at 23000" in trained_steps(case, "default")
+
+
 def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tmp_path, fakes, fast_figures,
                                                                              capsys):
     """A long study can be read while it runs: --tabulate-only trains nothing, tabulates

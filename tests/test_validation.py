@@ -48,6 +48,33 @@ def test_the_height_split_holds_out_one_interior_height():
         validation.holdout_height(np.repeat([0.1, 0.4], 5), 0)
 
 
+def _twin(x, z, index):
+    """The index of probe ``index``'s mirror image about x = 0 (itself on the axis), or None."""
+    match = np.flatnonzero(np.isclose(z, z[index]) & np.isclose(x, -x[index], atol=1e-12))
+    return int(match[0]) if match.size else None
+
+
+def test_the_pairs_split_holds_out_both_mirror_twins():
+    x = np.tile((np.arange(10) - 4.5) * 0.012, 8)   # 10 cell centres across a symmetric width
+    z = np.repeat(np.linspace(0.05, 0.8, 8), 10)    # at 8 heights: 40 mirror pairs
+    fit, held, pairs = validation.holdout_mirror_pairs(x, z, seed=0)
+    assert pairs == 5 and held.size == 10 and fit.size == 70
+    assert np.array_equal(np.sort(np.concatenate([fit, held])), np.arange(80))
+    assert all(_twin(x, z, i) in held for i in held)   # no held-out probe has its twin fitted
+    assert np.array_equal(held, validation.holdout_mirror_pairs(x, z, seed=0)[1])
+    assert not np.array_equal(held, validation.holdout_mirror_pairs(x, z, seed=1)[1])
+    # the points split, by contrast, leaves most held-out probes' twins in the fit set
+    _, points_held = validation.holdout_indices(80, seed=0)
+    assert sum(_twin(x, z, i) not in points_held for i in points_held) > points_held.size // 2
+    # a probe without a twin and one on the axis are pairs of one
+    lone_x, lone_z = np.array([-0.01, 0.01, 0.0, 0.02]), np.full(4, 0.1)
+    for seed in range(8):
+        _, held, pairs = validation.holdout_mirror_pairs(lone_x, lone_z, seed)
+        assert pairs == 1 and held.tolist() in ([0, 1], [2], [3])
+    with pytest.raises(ValueError, match="1 mirror pair"):
+        validation.holdout_mirror_pairs(np.array([-0.01, 0.01]), np.array([0.1, 0.1]), 0)
+
+
 def test_held_out_errors_by_hand():
     reconstruction, probes = _probes_and_field()
     held = np.array([0, 2])
@@ -145,6 +172,16 @@ def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, ca
     assert result["split"]["kind"] == "height" and np.all(z[held] == result["split"]["height_m"])
     assert z.min() < result["split"]["height_m"] < z.max() and held.size == 20   # one row of pipe_tiny
     assert f"(every probe at z = {result['split']['height_m']:.5g} m)" in (
+        tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    # the pairs split: both mirror twins of every held-out probe held out
+    assert main(["run", "all", *out, "--validate", "pairs"]) == 0
+    assert "1/8 of the probes' mirror pairs held out" in capsys.readouterr().out
+    result = json.loads((run_dir / "validation.json").read_text())
+    held = np.array(result["split"]["held_out_indices"])
+    x = probes["x"].values
+    assert result["split"]["kind"] == "pairs" and result["split"]["pairs_held_out"] == round(count / 2 / 8)
+    assert held.size == 2 * result["split"]["pairs_held_out"] and all(_twin(x, z, i) in held for i in held)
+    assert "(a seeded eighth of the mirror pairs about x = 0, both probes of each)" in (
         tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
     assert main(["run", "all", *out, "--probes", "random640", "--validate", "height"]) == 2
     err = capsys.readouterr().err
