@@ -205,7 +205,10 @@ PRESETS = {
 # the log-temperature output off (0.070). The float64 L-BFGS finish measured 0.027
 # alone once the line search that had kept every L-BFGS step at zero was fixed
 # (POLISH_EVALUATIONS), after this recipe's runs had started: its combination with
-# the two is not measured yet, so it stays off here.
+# the two is not measured yet, so it stays off here. Those mirror figures are the
+# points split's, which favours a mirror: most held-out probes' mirror twins were
+# fitted, and a mirror-symmetric network predicts a probe by its twin's fit
+# (pipeline.validation.holdout_mirror_pairs; the pairs split judges it fairly).
 PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss_balance="gradient_norm",
                                           mirror=True)
 # The budgets' recipe was ``fast+lbfgs64``: ``fast`` whose last 1000 iterations are the
@@ -222,6 +225,14 @@ PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss
 METHOD_VARIANTS = {
     "logtheta": {"temperature_output": "log"},
     "gradnorm": {"loss_balance": "gradient_norm"},
+    # judged by the mirror-pairs split (--split pairs; the points split favours it), over
+    # the budgets' recipes, pipe_coarse, 9000 iterations: noise-free split 0 0.0159 ->
+    # 0.0143 (-10 %, at the margin); heights8 at 5 % noise, splits 0 and 1, held-out
+    # above the noise 0.0503 -> 0.0313 (-38 %; z u_x -4.7, eps_s -3.2, u_z and theta_s
+    # unresolved) (results/studies/ablation_pipe.md, mirrorpairs, noisemirrorpairs). Not
+    # in the recipes: each step evaluates the network at (x, z) and (-x, z), so the
+    # trainings took 2.2-2.5x the wall time, which the default budget's 24000 steps on
+    # this 2-core machine cannot spend inside its 20 minutes.
     "mirror": {"mirror": True},
     "lbfgs64": {"polish_iterations": 1000, "polish_dtype": "float64", "polish_resample": 250},
     "soap": {"optimizer": "soap"},

@@ -280,7 +280,10 @@ def read_table(path: Path) -> dict[str, dict]:
 GROUPS = {
     "values": "The `fast` recipe's own values, one changed at a time (learning rate with its 100:1 decay, "
               "minibatch, data warm-up), over `fast` as it was before this choice.",
-    "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now.",
+    "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now. The rows "
+        "with `mirror` were judged by the points split, which lets a mirror-symmetric network predict most "
+        "held-out probes from their measured twins (the split favours it); `mirrorpairs` below judges it "
+        "fairly.",
     "full": "On the paper's 80 x 560 grid (scene `pipe`): `fast+lbfgs64`, the `default` budget's recipe "
             "until this table chose SOAP over it, and it with one more method or value, 24000 iterations.",
     "fullheight": "As `full`, judged by the height split (`--split height`: the validation model never sees "
@@ -296,6 +299,12 @@ GROUPS = {
                 "factor while its misfit lies within two standard errors of the floor's own scatter.",
     "noisefitheight": "As `noisefit`, judged by the height split (`--split height`: the validation model "
                       "never sees one interior probe height, and is scored on its noisy probes).",
+    "mirrorpairs": "Exact mirror symmetry (`mirror`) over the `default` budget's recipe, judged by the "
+                   "mirror-pairs split (`--split pairs`: both probes of each held-out mirror pair about x = 0 "
+                   "held out, so that no network can predict a held-out probe from its measured twin).",
+    "noisemirrorpairs": "As `mirrorpairs`, heights8 with 5 % relative probe noise over the noisy recipe "
+                        "(`fast+lbfgs64+soap+discrepancy2se`), judged as `noisefit` (the probes' own noise "
+                        "taken out, a direction only where the noisy probes resolve it).",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
 }
