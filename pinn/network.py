@@ -36,7 +36,15 @@ Options, each off by default (the paper's network, bit for bit):
 * ``mirror=True``: exact symmetry about the channel axis x = 0. The network ``N`` is
   evaluated at (x, z) and (-x, z) and the pre-activations combined as
   ``a_0 = (N_0(x) - N_0(-x)) / 2`` (u_x odd) and ``a_k = (N_k(x) + N_k(-x)) / 2``
-  (u_z, eps_s, theta_s even), before the point-wise output maps.
+  (u_z, eps_s, theta_s even), before the point-wise output maps. That costs two network
+  passes a point. ``mirror_form="even"`` gets the same symmetry from one pass: the
+  network sees the folded input ``(2 s_x^2 - 1, s_z)`` instead of ``(s_x, s_z)``, so
+  every output is even in x, and ``a_0 = s_x N_0`` is odd. These are all the smooth
+  symmetric fields (a smooth even function of x is a smooth function of x^2, Whitney
+  1943, and an odd one is x times one), and the fold is smooth at the axis, where
+  |x| would put a kink in every derivative. The folded input spans [-1, 1] like the
+  others, and is stretched twofold at the walls (d/ds_x = 4 s_x), where the fields'
+  layers are, and flat at the axis, where the fields are.
 * ``fourier_features=m`` (``fourier_sigma``): the first layer sees
   ``[s, sin(B s), cos(B s)]`` instead of ``s``, with ``B`` an (m, 2) matrix of
   N(0, sigma^2) entries drawn once at initialisation (a buffer; Tancik et al. 2020,
@@ -79,6 +87,9 @@ RWF_STD = 0.1
 #: of these scenes, so that an early wild output cannot overflow the closures.
 LOG_TEMPERATURE_BOUNDS = (-30.0, 5.0)
 TEMPERATURE_OUTPUTS = ("softplus", "log")
+#: How ``mirror`` makes the network symmetric: the average of two passes, or one pass
+#: of the folded input (module docstring).
+MIRROR_FORMS = ("average", "even")
 #: Parity of the four outputs under x -> -x: u_x odd, u_z, eps_s, theta_s even.
 MIRROR_PARITY = (-1.0, 1.0, 1.0, 1.0)
 
@@ -124,6 +135,7 @@ class GranularPINN(nn.Module):
         generator: torch.Generator | None = None,
         temperature: str = "softplus",
         mirror: bool = False,
+        mirror_form: str = "average",
         fourier_features: int = 0,
         fourier_sigma: float = 1.0,
         weight_factorisation: bool = False,
@@ -134,6 +146,9 @@ class GranularPINN(nn.Module):
         self.eps_max = float(eps_max)
         self.temperature = temperature
         self.mirror = bool(mirror)
+        if mirror_form not in MIRROR_FORMS:
+            raise ValueError(f"mirror form {mirror_form!r}: expected one of {MIRROR_FORMS}")
+        self.mirror_form = mirror_form
         if fourier_features < 0 or not fourier_sigma > 0.0:
             raise ValueError(f"Fourier features: count {fourier_features} must be >= 0 and sigma "
                              f"{fourier_sigma} > 0")
@@ -192,14 +207,25 @@ class GranularPINN(nn.Module):
 
     def preactivations(self, points):
         """Output-layer pre-activations ``a`` at ``points`` ((N, 2) in m, or a coordinate jet);
-        with ``mirror``, the symmetrised combination of the module docstring."""
+        with ``mirror``, the symmetrised combination or the folded pass of the module
+        docstring."""
         if isinstance(points, jets.Jet):
             hidden = points
         else:
             hidden = points * self.input_scale + self.input_offset
         if not self.mirror:
             return self._network(hidden)
+        if self.mirror_form == "even":
+            return self._folded(hidden)
         return self._symmetrised(hidden)
+
+    def _folded(self, scaled):
+        """One network pass over the folded inputs (2 s_x^2 - 1, s_z), with u_x's
+        pre-activation s_x N_0 (jets: the fold and the product carry their own
+        derivatives)."""
+        s_x, s_z = scaled[..., 0:1], scaled[..., 1:2]
+        a = self._network(jets.concatenate([2.0 * (s_x * s_x) - 1.0, s_z]))
+        return jets.concatenate([s_x * a[..., 0:1], a[..., 1:]])
 
     def _symmetrised(self, scaled):
         """One network pass over the scaled inputs and their mirror images (s_x -> -s_x,

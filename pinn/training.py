@@ -97,7 +97,9 @@ class Preset:
       per equation and per data term from the norms of their gradients, re-estimated every
       ``balance_every`` steps with moving-average factor ``balance_alpha``
       (:mod:`pinn.weighting`, Wang, Teng & Perdikaris 2021).
-    * ``mirror``: exact symmetry about x = 0 (u_x odd, the others even).
+    * ``mirror``: exact symmetry about x = 0 (u_x odd, the others even); ``mirror_form``:
+      "average" of two network passes, or one "even" pass of the folded input
+      (:class:`pinn.network.GranularPINN`).
     * ``polish_dtype``: None (the training's precision) or "float64", the precision of
       the L-BFGS finish (the network and the problem are promoted for it, and the
       weights stay float64 after it); ``polish_resample``: a fresh draw of the polish's
@@ -138,6 +140,7 @@ class Preset:
     balance_every: int = 250
     balance_alpha: float = 0.9
     mirror: bool = False
+    mirror_form: str = "average"
     polish_dtype: str | None = None
     polish_resample: int = 0
     optimizer: str = "adam"
@@ -168,7 +171,8 @@ class Preset:
 #: Preset fields added after runs were first recorded (see :meth:`Budget.settings`).
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
-                     "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band")
+                     "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
+                     "mirror_form")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -234,6 +238,13 @@ METHOD_VARIANTS = {
     # trainings took 2.2-2.5x the wall time, which the default budget's 24000 steps on
     # this 2-core machine cannot spend inside its 20 minutes.
     "mirror": {"mirror": True},
+    # the same symmetry from one pass of the network over the folded input. Judged as
+    # ``mirror`` (ablation_pipe.md, noisemirroreven), over the noisy recipe, pipe_coarse,
+    # 9000 iterations, split 0: raw held-out 0.0797 -> 0.0604 (-24 %; z u_x -5.5, eps_s
+    # -3.1, u_z and theta_s unresolved), where the two-pass ``mirror`` gave 0.0612, at
+    # 1.24x the baseline's wall time (439 s against 354 s beside other work) where
+    # ``mirror`` took 2.4x. Not in the recipes yet (see README, "PINN methods").
+    "mirroreven": {"mirror": True, "mirror_form": "even"},
     "lbfgs64": {"polish_iterations": 1000, "polish_dtype": "float64", "polish_resample": 250},
     "soap": {"optimizer": "soap"},
     "fourier": {"fourier_features": 16},
@@ -424,8 +435,8 @@ BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], nam
 def network_options(preset: Preset) -> dict:
     """Keyword arguments of :class:`GranularPINN` that the preset decides."""
     return {"temperature": preset.temperature_output, "mirror": preset.mirror,
-            "fourier_features": preset.fourier_features, "fourier_sigma": preset.fourier_sigma,
-            "weight_factorisation": preset.weight_factorisation}
+            "mirror_form": preset.mirror_form, "fourier_features": preset.fourier_features,
+            "fourier_sigma": preset.fourier_sigma, "weight_factorisation": preset.weight_factorisation}
 
 
 def build_model(scene: Scene, preset: Preset, probe_theta=None,

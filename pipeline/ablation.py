@@ -305,6 +305,10 @@ GROUPS = {
     "noisemirrorpairs": "As `mirrorpairs`, heights8 with 5 % relative probe noise over the noisy recipe "
                         "(`fast+lbfgs64+soap+discrepancy2se`), judged as `noisefit` (the probes' own noise "
                         "taken out, a direction only where the noisy probes resolve it).",
+    "mirroreven": "As `mirrorpairs`, the one-pass mirror (`mirroreven`: the network of the folded input "
+                  "(2 s_x^2 - 1, s_z), u_x = s_x N_0) in place of the two-pass average (`mirror`, "
+                  "whose rows are in `mirrorpairs`).",
+    "noisemirroreven": "As `noisemirrorpairs`, the one-pass mirror (`mirroreven`) over the noisy recipe.",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
 }

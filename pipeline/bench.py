@@ -9,7 +9,8 @@ the machine's load hits both alike. The figure is the median over blocks. A thir
 runs the jet step through ``torch.compile`` (what the training budgets use); its one-off
 compile time is reported apart (``GRANULAR_PINN_BENCH_COMPILE=0`` skips it). One JSON
 line goes to stdout: ``speedup`` is autograd over eager jets, ``speedup_compiled``
-autograd over compiled jets.
+autograd over compiled jets. ``--mirror average|even`` times the mirror-symmetric
+network of that form (:class:`pinn.network.GranularPINN`) in all three copies.
 """
 
 from __future__ import annotations
@@ -70,20 +71,24 @@ def _compiled_stepper(model: GranularPINN, problem: TrainingProblem):
 
 
 def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe", seed: int = 0,
-            blocks: int = BLOCKS, steps_per_block: int = STEPS_PER_BLOCK, compiled: bool = True) -> dict:
+            blocks: int = BLOCKS, steps_per_block: int = STEPS_PER_BLOCK, compiled: bool = True,
+            mirror: str = "off") -> dict:
     """Interleaved per-step timings (ms) of the jet steps (eager and, with ``compiled``,
-    through torch.compile) and the nested-autograd steps."""
+    through torch.compile) and the nested-autograd steps, of the network with ``mirror``
+    ("off", or a form of :data:`pinn.network.MIRROR_FORMS`)."""
     torch_dtype = getattr(torch, dtype)
     scene = load_scene(scene_name)
     problem = _problem(scene, points, torch_dtype, seed)
-    jet_model = GranularPINN.for_scene(scene, generator=torch.Generator().manual_seed(seed)).to(torch_dtype)
-    autograd_model = GranularPINN.for_scene(scene).to(torch_dtype)
+    options = {} if mirror == "off" else {"mirror": True, "mirror_form": mirror}
+    jet_model = GranularPINN.for_scene(scene, generator=torch.Generator().manual_seed(seed),
+                                       **options).to(torch_dtype)
+    autograd_model = GranularPINN.for_scene(scene, **options).to(torch_dtype)
     autograd_model.load_state_dict(jet_model.state_dict())
     steppers = {"jet": _stepper(jet_model, problem, jet_residuals),
                 "autograd": _stepper(autograd_model, problem, autograd_residuals)}
     compile_s = None
     if compiled:
-        compiled_model = GranularPINN.for_scene(scene).to(torch_dtype)
+        compiled_model = GranularPINN.for_scene(scene, **options).to(torch_dtype)
         compiled_model.load_state_dict(jet_model.state_dict())
         steppers["jet_compiled"] = _compiled_stepper(compiled_model, problem)
         started = time.perf_counter()
@@ -110,6 +115,7 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
         "bench": "pinn training step",
         "points": points,
         "dtype": dtype,
+        "mirror": mirror,
         "threads": torch.get_num_threads(),
         "jet_ms": round(jet_ms, 2),
         "autograd_ms": round(autograd_ms, 2),
@@ -124,7 +130,8 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
 
 
 def pinn_main(args) -> int:
-    """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64] [--threads N]``."""
+    """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64] [--threads N]
+    [--mirror off|average|even]``."""
     from cfd.errors import BadInput
     from pipeline.train_stage import pick_threads
 
@@ -133,5 +140,6 @@ def pinn_main(args) -> int:
 
     torch.set_num_threads(pick_threads(getattr(args, "threads", None)))
     compiled = os.environ.get("GRANULAR_PINN_BENCH_COMPILE", "1") != "0"
-    print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype), compiled=compiled)))
+    print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype), compiled=compiled,
+                             mirror=getattr(args, "mirror", "off"))))
     return 0

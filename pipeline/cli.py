@@ -18,6 +18,8 @@ PROBE_SETS = ("heights8", "heights6", "heights4", "heights2", "random640")
 #: --validate's held-out splits (pipeline.validation.SPLITS, kept here so that parsing
 #: the arguments imports nothing heavy)
 VALIDATION_SPLITS = ("points", "height", "pairs")
+#: bench pinn --mirror: off, or one of pinn.network.MIRROR_FORMS (likewise)
+BENCH_MIRRORS = ("off", "average", "even")
 RESULTS = Path("results")
 
 
@@ -161,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     bench.add_argument("--threads", type=int, default=None,
                        help="pinn: torch threads (default: as training picks them)")
+    bench.add_argument("--mirror", choices=BENCH_MIRRORS, default="off",
+                       help="pinn: the network's mirror symmetry (two-pass average, or one even pass)")
     return parser
 
 

@@ -492,6 +492,7 @@ def load_model(path: Path, scene: Scene) -> GranularPINN:
     preset = json.loads(attrs.get("settings_json") or "{}").get("preset", {})
     model = GranularPINN.for_scene(scene, temperature=preset.get("temperature_output", "softplus"),
                                    mirror=bool(preset.get("mirror", False)),
+                                   mirror_form=preset.get("mirror_form", "average"),
                                    fourier_features=int(preset.get("fourier_features", 0)),
                                    fourier_sigma=float(preset.get("fourier_sigma", 1.0)),
                                    weight_factorisation=bool(preset.get("weight_factorisation", False)))

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from cfd.scene import load_scene
-from pinn import jets, training
+from pinn import jets, network, training
 from pinn.network import GranularPINN
 from pinn.residuals import autograd_residuals, jet_residuals, residual_scales
 from pinn.training import PRESETS, Budget, Preset, TrainingProblem, build_model, train
@@ -158,7 +158,10 @@ def test_log_temperature_output_by_hand():
 @pytest.mark.parametrize("options", [{"temperature": "log"}, {"mirror": True},
                                      {"temperature": "log", "mirror": True},
                                      {"fourier_features": 6}, {"weight_factorisation": True},
-                                     {"fourier_features": 6, "weight_factorisation": True, "mirror": True}])
+                                     {"fourier_features": 6, "weight_factorisation": True, "mirror": True},
+                                     {"mirror": True, "mirror_form": "even"},
+                                     {"temperature": "log", "mirror": True, "mirror_form": "even",
+                                      "fourier_features": 6}])
 def test_jet_residuals_equal_autograd_residuals_with_the_options(options):
     model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(3), **options).double()
     if options.get("temperature") == "log":
@@ -226,12 +229,14 @@ def test_weight_factorisation_starts_as_the_plain_network_and_trains_its_scales(
 
 
 # -- mirror symmetry ----------------------------------------------------------------------
-def test_mirror_makes_u_x_odd_and_the_rest_even_to_rounding():
+@pytest.mark.parametrize("form", ["average", "even"])
+def test_mirror_makes_u_x_odd_and_the_rest_even_to_rounding(form):
     """Symmetric by construction, to the rounding of one batch row against another: a
     CPU's matrix kernels may round the same input differently at another row of the
     batch (on an AMD EPYC: values by up to 1.3e-16, x-derivatives of order 0.5 by
     2.4e-15), so not always bit for bit. A lost symmetry shows at 1e-2."""
-    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(5), mirror=True).double()
+    model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(5), mirror=True,
+                                   mirror_form=form).double()
     points = torch.tensor([[0.013, 0.2], [0.041, 0.7], [0.0, 0.3]], dtype=torch.float64)
     mirrored = points * torch.tensor([-1.0, 1.0], dtype=torch.float64)
     here, there = model(points), model(mirrored)
@@ -257,6 +262,37 @@ def test_mirror_is_the_average_of_the_network_and_its_reflection():
     parity = torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64)
     expected = 0.5 * (plain.preactivations(points) + parity * plain.preactivations(flipped))
     assert torch.allclose(mirror.preactivations(points), expected, rtol=1e-14, atol=1e-16)
+
+
+def test_the_even_mirror_is_one_pass_of_the_plain_network_over_the_folded_input():
+    """``mirror_form="even"``: the pre-activations are the plain network's (same weights)
+    at (x_f, z), with x_f the point whose scaled s_x is 2 s_x^2 - 1, and u_x's times s_x,
+    from a single network pass over the batch (not the two of the average)."""
+    plain = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(6)).double()
+    even = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(6), mirror=True,
+                                  mirror_form="even").double()
+    points = torch.tensor([[0.02, 0.4], [-0.05, 0.1], [0.0, 0.6]], dtype=torch.float64)
+    scale = even.input_scale[0]  # 2 / W, as the network holds it
+    s_x = points[:, 0] * scale
+    folded = torch.stack([(2.0 * s_x ** 2 - 1.0) / scale, points[:, 1]], dim=1)
+    expected = plain.preactivations(folded)
+    expected[:, 0] *= s_x
+    rows, plain_pass = [], even._network
+    even._network = lambda hidden: rows.append(hidden.shape[0]) or plain_pass(hidden)
+    assert torch.allclose(even.preactivations(points), expected, rtol=1e-13, atol=1e-15)  # x_f rounds
+    assert rows == [3]
+    with pytest.raises(ValueError, match="mirror form"):
+        GranularPINN.for_scene(SCENE, mirror=True, mirror_form="odd")
+
+
+def test_the_bench_times_the_mirror_form_it_is_given():
+    """``pipeline bench pinn --mirror``: the parser's forms are the network's, and the
+    JSON line names the form its three copies were built with."""
+    from pipeline import bench, cli
+
+    assert cli.BENCH_MIRRORS == ("off",) + network.MIRROR_FORMS
+    figures = bench.measure(points=64, blocks=1, steps_per_block=1, compiled=False, mirror="even")
+    assert figures["mirror"] == "even" and figures["jet_ms"] > 0.0 and figures["autograd_ms"] > 0.0
 
 
 # -- gradient-norm balance ----------------------------------------------------------------
@@ -351,13 +387,12 @@ def test_a_saved_model_comes_back_with_its_output_options(tmp_path):
     """model.h5 records the preset; load_model rebuilds the log output and the mirror."""
     from pipeline import train_stage
 
-    preset = PRESETS["fast+logtheta"]
-    model = build_model(SCENE, dataclasses.replace(preset, mirror=True), torch.tensor([1e-3, 1e-1]),
-                        generator=torch.Generator().manual_seed(0))
-    settings = {"preset": dataclasses.asdict(dataclasses.replace(preset, mirror=True))}
+    preset = dataclasses.replace(PRESETS["fast+logtheta"], mirror=True, mirror_form="even")
+    model = build_model(SCENE, preset, torch.tensor([1e-3, 1e-1]), generator=torch.Generator().manual_seed(0))
+    settings = {"preset": dataclasses.asdict(preset)}
     path = train_stage.write_checkpoint({"model": model.state_dict()}, tmp_path / "model.h5", settings)
     loaded = train_stage.load_model(path, SCENE)
-    assert loaded.temperature == "log" and loaded.mirror
+    assert loaded.temperature == "log" and loaded.mirror and loaded.mirror_form == "even"
     points = torch.tensor([[0.02, 0.3], [-0.04, 0.6]])
     with torch.no_grad():
         for a, b in zip(model(points), loaded(points)):
