@@ -239,11 +239,11 @@ METHOD_VARIANTS = {
     # this 2-core machine cannot spend inside its 20 minutes.
     "mirror": {"mirror": True},
     # the same symmetry from one pass of the network over the folded input. Judged as
-    # ``mirror`` (ablation_pipe.md, noisemirroreven), over the noisy recipe, pipe_coarse,
-    # 9000 iterations, split 0: raw held-out 0.0797 -> 0.0604 (-24 %; z u_x -5.5, eps_s
-    # -3.1, u_z and theta_s unresolved), where the two-pass ``mirror`` gave 0.0612, at
-    # 1.24x the baseline's wall time (439 s against 354 s beside other work) where
-    # ``mirror`` took 2.4x. Not in the recipes yet (see README, "PINN methods").
+    # ``mirror`` (ablation_pipe.md, noisemirroreven), over the noisy recipe at 5 % noise,
+    # by the pairs split: pipe_coarse, 9000 iterations, raw held-out -19 % over splits 0
+    # and 1 (-24 %, -15 %; z u_x -4.4, eps_s -3.5), as the two-pass ``mirror`` did;
+    # pipe, 24000 iterations, split 0: -2 %, u_x resolved worse (z +3.1), where ``mirror``
+    # gave -10 %. Not in the recipes: the full grid does not bear it out.
     "mirroreven": {"mirror": True, "mirror_form": "even"},
     "lbfgs64": {"polish_iterations": 1000, "polish_dtype": "float64", "polish_resample": 250},
     "soap": {"optimizer": "soap"},

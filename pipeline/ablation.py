@@ -309,6 +309,8 @@ GROUPS = {
                   "(2 s_x^2 - 1, s_z), u_x = s_x N_0) in place of the two-pass average (`mirror`, "
                   "whose rows are in `mirrorpairs`).",
     "noisemirroreven": "As `noisemirrorpairs`, the one-pass mirror (`mirroreven`) over the noisy recipe.",
+    "twoheights": "heights2 (the paper's two probe heights), noise-free: the one-pass mirror (`mirroreven`) "
+                 "over the noise-free recipe (`fast+lbfgs64+soap`), judged by the pairs split.",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
 }
