@@ -44,7 +44,7 @@ Options, each off by default (the paper's network, bit for bit):
   1943, and an odd one is x times one), and the fold is smooth at the axis, where
   |x| would put a kink in every derivative. The folded input spans [-1, 1] like the
   others, and is stretched twofold at the walls (d/ds_x = 4 s_x), where the fields'
-  layers are, and flat at the axis, where the fields are.
+  layers are, and flat at the axis (d/ds_x = 0), which the network so sees coarsest.
 * ``fourier_features=m`` (``fourier_sigma``): the first layer sees
   ``[s, sin(B s), cos(B s)]`` instead of ``s``, with ``B`` an (m, 2) matrix of
   N(0, sigma^2) entries drawn once at initialisation (a buffer; Tancik et al. 2020,
