@@ -432,11 +432,25 @@ BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], nam
                 for method in METHOD_VARIANTS})
 
 
+#: The keyword arguments of :class:`GranularPINN` that a preset decides, and the preset
+#: fields that hold them.
+NETWORK_FIELDS = {"temperature": "temperature_output", "mirror": "mirror", "mirror_form": "mirror_form",
+                  "fourier_features": "fourier_features", "fourier_sigma": "fourier_sigma",
+                  "weight_factorisation": "weight_factorisation"}
+
+
 def network_options(preset: Preset) -> dict:
     """Keyword arguments of :class:`GranularPINN` that the preset decides."""
-    return {"temperature": preset.temperature_output, "mirror": preset.mirror,
-            "mirror_form": preset.mirror_form, "fourier_features": preset.fourier_features,
-            "fourier_sigma": preset.fourier_sigma, "weight_factorisation": preset.weight_factorisation}
+    return {option: getattr(preset, name) for option, name in NETWORK_FIELDS.items()}
+
+
+def recorded_network_options(record: dict) -> dict:
+    """:func:`network_options` of a preset as a model.h5 records it (``settings_json``'s
+    ``preset``, :meth:`Budget.settings`): a field the record lacks (left at its default,
+    see :data:`RECORDED_WHEN_SET`, or from a run made before it existed) takes the
+    :class:`Preset` default, so that an empty record is the paper's network."""
+    defaults = {f.name: f.default for f in dataclasses.fields(Preset)}
+    return {option: record.get(name, defaults[name]) for option, name in NETWORK_FIELDS.items()}
 
 
 def build_model(scene: Scene, preset: Preset, probe_theta=None,

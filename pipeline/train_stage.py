@@ -40,7 +40,7 @@ from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
 from pinn.training import (BUDGETS, ENGINES, PRESETS, Budget, TrainingProblem, build_model, engine_budget,
-                            predict, train)
+                            predict, recorded_network_options, train)
 from pipeline import io
 from pipeline.score import l2_relative_error
 
@@ -490,12 +490,7 @@ def load_model(path: Path, scene: Scene) -> GranularPINN:
     a preset recorded without them (older files) is the paper's network."""
     state, attrs = read_checkpoint(path)
     preset = json.loads(attrs.get("settings_json") or "{}").get("preset", {})
-    model = GranularPINN.for_scene(scene, temperature=preset.get("temperature_output", "softplus"),
-                                   mirror=bool(preset.get("mirror", False)),
-                                   mirror_form=preset.get("mirror_form", "average"),
-                                   fourier_features=int(preset.get("fourier_features", 0)),
-                                   fourier_sigma=float(preset.get("fourier_sigma", 1.0)),
-                                   weight_factorisation=bool(preset.get("weight_factorisation", False)))
+    model = GranularPINN.for_scene(scene, **recorded_network_options(preset))
     # in the weights' own precision (float64 after a float64 L-BFGS finish), not rounded
     dtype = next(iter(state["model"].values())).dtype
     model.to(dtype).load_state_dict(state["model"])

@@ -383,6 +383,17 @@ def test_variant_presets_are_fast_with_one_method_on():
         assert training.BUDGETS[f"default+{method}"].preset == f"fast+{method}"
 
 
+def test_a_recorded_preset_gives_back_its_network_options():
+    """What Budget.settings records (fields at their defaults dropped) and what older
+    runs recorded (no such fields at all) rebuild the network the preset trained."""
+    for method in ("fourier", "rwf", "logtheta", "mirroreven"):
+        record = training.BUDGETS[f"default+{method}"].settings()["preset"]
+        assert training.recorded_network_options(record) == training.network_options(PRESETS[f"fast+{method}"])
+    paper = training.network_options(PRESETS["paper"])
+    assert training.recorded_network_options({}) == paper
+    assert paper["temperature"] == "softplus" and not paper["mirror"] and paper["fourier_features"] == 0
+
+
 def test_a_saved_model_comes_back_with_its_output_options(tmp_path):
     """model.h5 records the preset; load_model rebuilds the log output and the mirror."""
     from pipeline import train_stage
