@@ -332,17 +332,21 @@ def value(x) -> torch.Tensor:
     return x.value if isinstance(x, Jet) else x
 
 
-def coordinate_jets(points: torch.Tensor, scale: torch.Tensor, offset: torch.Tensor) -> Jet:
-    """The order-2 jet of the affine input map ``s = scale * (x, z) + offset``.
+def coordinate_jets(points: torch.Tensor, scale: torch.Tensor, offset: torch.Tensor, order: int = 2) -> Jet:
+    """The jet (order 2, or 1) of the affine input map ``s = scale * (x, z) + offset``.
 
     ``points`` is (N, 2) in metres; the jet has batch shape (N, 2): ``ds_0/dx = scale_0``,
     ``ds_1/dz = scale_1``, all second derivatives zero. Derivatives carried from here on
     are with respect to the physical (x, z), in m^-1 and m^-2.
     """
+    if order not in COMPONENTS:
+        raise ValueError(f"jet order {order!r}: 1 or 2")
     scaled = points * scale + offset
-    zeros = torch.zeros_like(scaled)
     unit_x = torch.zeros_like(scaled)
     unit_x[:, 0] = scale[0]
     unit_z = torch.zeros_like(scaled)
     unit_z[:, 1] = scale[1]
+    if order == 1:
+        return Jet((scaled, unit_x, unit_z))
+    zeros = torch.zeros_like(scaled)
     return Jet((scaled, unit_x, unit_z, zeros, zeros, zeros))

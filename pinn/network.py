@@ -270,8 +270,9 @@ class GranularPINN(nn.Module):
         """Values of the four fields at ``points`` (N, 2), metres."""
         return self.activate(self.preactivations(points))
 
-    def forward_jets(self, points: torch.Tensor) -> Fields:
-        """Order-2 jets (value, first and second derivatives in physical x, z) at ``points``."""
+    def forward_jets(self, points: torch.Tensor, order: int = 2) -> Fields:
+        """Jets of ``order`` (value and derivatives in physical x, z: first and second, or
+        first only) at ``points``."""
         coordinates = jets.coordinate_jets(points, self.input_scale.to(points.dtype),
-                                           self.input_offset.to(points.dtype))
+                                           self.input_offset.to(points.dtype), order)
         return self.activate(self.preactivations(coordinates))

@@ -31,6 +31,16 @@ object that says how to take ``grad`` of a quantity. Three calculi serve three u
 
 The closures come from :mod:`cfd.closures`, evaluated on whatever type the calculus
 hands them; they are never differentiated by hand.
+
+The paper's problem has no boundary conditions. :func:`wall_residuals` writes the
+scene's wall conditions (``[walls]``, the same ones the CFD solver applies at x = +-W/2)
+as residuals at wall points, for a preset that asks for them (``walls``,
+:class:`pinn.training.Preset`): impermeability u_x = 0; for the axial velocity no slip
+(u_z = 0), free slip (zero shear, mu du_z/dn = 0) or the Johnson-Jackson partial slip
+(mu du_z/dn + C u_z = 0, :func:`cfd.closures.wall_slip_coefficient`); for the granular
+energy the adiabatic wall (k dTh/dn = 0) or the Johnson-Jackson flux (k dTh/dn = C u_z^2
+- D_w, :func:`cfd.closures.wall_dissipation`), n the outward normal. Each is divided
+by its scale (u0, rho u0^2, rho u0^3), so that it reads as a fraction of the inflow's.
 """
 
 from __future__ import annotations
@@ -210,6 +220,47 @@ def residual_scales(scene: Scene) -> dict[str, float]:
     }
 
 
+def wall_residuals(fields: Fields, normal: torch.Tensor, scene: Scene, calculus) -> dict:
+    """The scene's wall conditions (module docstring) at wall points whose outward
+    normal is ``normal`` (N,) times x, dimensionless, keyed by the equation each one
+    closes: ``momentum_x`` (u_x = 0), ``momentum_z`` (the axial velocity's condition) and,
+    with conduction on, ``energy``. ``fields`` needs first derivatives only."""
+    material, effects, walls = scene.material, scene.effects, scene.walls
+    rho, u0 = material.particle_density, scene.inlet.u_z
+    grad, value = calculus.grad, calculus.value
+    dux_dx, dux_dz = grad(fields.u_x)
+    duz_dx, duz_dz = grad(fields.u_z)
+    dth_dx, _ = grad(fields.theta_s)
+    u_x, u_z, eps, theta = (value(field) for field in fields)
+    out = {"momentum_x": u_x / u0}
+    slip = 0.0
+    if walls.velocity == "no-slip":
+        out["momentum_z"] = u_z / u0
+        u_slip = 0.0
+    else:
+        mu = closures.shear_viscosity(eps, theta, material)
+        if effects.frictional_stress:
+            invariant = closures.strain_rate_invariant(dux_dx, dux_dz, duz_dx, duz_dz)
+            mu = mu + closures.frictional_viscosity(eps, invariant, scene.friction, material)
+        if walls.velocity == "johnson-jackson":
+            slip = closures.wall_slip_coefficient(eps, theta, material, walls.specularity)
+        out["momentum_z"] = (mu * normal * duz_dx + slip * u_z) / (rho * u0 ** 2)
+        u_slip = u_z
+    if effects.conduction:
+        flux = closures.conductivity(eps, theta, material) * normal * dth_dx
+        if walls.theta == "johnson-jackson":
+            flux = flux - (slip * u_slip * u_slip - closures.wall_dissipation(eps, theta, material))
+        out["energy"] = flux / (rho * u0 ** 3)
+    return out
+
+
+def wall_points(scene: Scene) -> np.ndarray:
+    """(2 nz, 2) points on both walls (x = -W/2, then +W/2) at the grid's row centres."""
+    z = scene.z_centres
+    half = 0.5 * scene.geometry.width
+    return np.concatenate([np.stack([np.full_like(z, side * half), z], axis=1) for side in (-1.0, 1.0)])
+
+
 # -- the three ways to get the derivatives -----------------------------------------------
 def jet_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, *, terms: bool = False):
     """Residuals at ``points`` (N, 2) with forward jets through the network."""
@@ -221,6 +272,18 @@ def autograd_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, 
     if not points.requires_grad:
         points = points.detach().clone().requires_grad_(True)
     return steady_residuals(model(points), scene, AutogradCalculus(points), terms=terms)
+
+
+def jet_wall_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene) -> dict:
+    """:func:`wall_residuals` at wall ``points`` (N, 2) with order-1 jets."""
+    return wall_residuals(model.forward_jets(points, order=1), torch.sign(points[:, 0]), scene, JET_CALCULUS)
+
+
+def autograd_wall_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene) -> dict:
+    """The same with reverse-mode autograd: the reference."""
+    if not points.requires_grad:
+        points = points.detach().clone().requires_grad_(True)
+    return wall_residuals(model(points), torch.sign(points[:, 0]).detach(), scene, AutogradCalculus(points))
 
 
 #: Axes whose steps agree to this relative tolerance count as uniform and get the

@@ -42,7 +42,8 @@ import torch
 from cfd.errors import SolverFailure
 from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
-from pinn.residuals import EQUATIONS, autograd_residuals, jet_residuals, residual_scales
+from pinn.residuals import (EQUATIONS, autograd_residuals, jet_residuals, jet_wall_residuals, residual_scales,
+                            wall_points)
 from pinn.sampling import CollocationSampler
 from pinn.weighting import DiscrepancyControl, GradientNormBalance
 
@@ -114,8 +115,16 @@ class Preset:
       refreshed every ``rad_every`` steps with exponent ``rad_k`` and uniform share
       ``rad_c`` (:mod:`pinn.sampling`).
     * ``residual_scaling``: "global" (paper: each equation's residual over one scale of
-      the scene, :func:`pinn.residuals.residual_scales`) or "local", each point's residual
-      also over the size of its own equation's terms there (:func:`locally_scaled`).
+      the scene, :func:`pinn.residuals.residual_scales`), "local", each point's residual
+      also over the size of its own equation's terms there (:func:`locally_scaled`), or
+      "band", over that size's RMS in the point's z-band, one of ``residual_bands`` of
+      equal height (:func:`locally_scaled` with ``bands``).
+    * ``walls``: the scene's wall conditions as residuals at both walls, every row of
+      the grid each step (:func:`pinn.residuals.wall_residuals`, order-1 jets whatever
+      the budget's engine), each added to the loss of the equation it closes as the mean
+      of its squares. Beyond the paper, whose inverse problem has no boundary
+      conditions; a user who knows the walls (no-slip, free-slip, Johnson-Jackson) has
+      this much more than the probes.
     * ``data_discrepancy``: for probes that state their noise (``probes.nc``'s ``noise``),
       each data term's weight is lowered, every ``discrepancy_every`` physics steps, while
       the term fits the probes closer than that noise would let the true field fit them
@@ -153,6 +162,8 @@ class Preset:
     rad_k: float = 1.0
     rad_c: float = 1.0
     residual_scaling: str = "global"
+    residual_bands: int = 16
+    walls: bool = False
     data_discrepancy: bool = False
     discrepancy_every: int = 250
     discrepancy_band: float = 0.0
@@ -172,7 +183,7 @@ class Preset:
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
-                     "mirror_form")
+                     "mirror_form", "residual_bands", "walls")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -258,6 +269,21 @@ METHOD_VARIANTS = {
     # residuals fell (z-momentum 71 % -> 59 %, energy 59 % -> 46 %) and the full field got
     # worse (u_z 0.29 -> 0.37, eps_s 0.34 -> 0.56)
     "localres": {"residual_scaling": "local"},
+    # the same, over each z-band's RMS of the local sizes, not each point's own. Measured,
+    # not kept (ablation_pipe.md, bandheight: pipe_coarse, heights8, 9000 iterations over
+    # fast+lbfgs64+soap, the height split): z = 0.11325 m held out 0.0416 -> 0.0538 (+29 %,
+    # every quantity worse), z = 0.42225 m 0.204 -> 0.219 (+7 %, no clear change); from
+    # heights2 (twoheights, shown only: its held-out probes lie on the two rows) the full
+    # field's u_z went 0.248 -> 0.391.
+    "bandres": {"residual_scaling": "band"},
+    # the scene's wall conditions as residuals (beyond the paper: it has no boundary
+    # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =
+    # 0.11325 m held out 0.0416 -> 0.0484 (+16 %), z = 0.42225 m 0.204 -> 0.204 (+0 %; u_z
+    # 0.088 -> 0.053, the others worse); from heights2 (twoheights, shown only) the wall
+    # layer stops slipping (first-column u_z 0.02-0.10 m/s above z = 0.05 m, reference
+    # 0.06-0.23) but stays cold (theta_s 0.004-0.03 against 0.17-0.31), and the full field
+    # moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850.
+    "walls": {"walls": True},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
     # held-out probes): pipe, points splits 0 and 1, helps (-16 %; combined z u_x -5.7,
@@ -477,6 +503,8 @@ class TrainingProblem:
     probe_values: torch.Tensor
     #: The probes' stated relative noise R (m = t (1 + R xi), SPEC section 3); 0: exact.
     probe_noise: float = 0.0
+    #: Points (2 nz, 2) on the walls where their conditions are residuals (``walls``).
+    wall_points: torch.Tensor | None = None
 
     @classmethod
     def from_arrays(cls, scene: Scene, collocation: np.ndarray, probe_points: np.ndarray,
@@ -489,8 +517,15 @@ class TrainingProblem:
 
     def to(self, dtype: torch.dtype) -> "TrainingProblem":
         """The same problem with its tensors in ``dtype``."""
+        walls = None if self.wall_points is None else self.wall_points.to(dtype)
         return TrainingProblem(self.scene, self.collocation.to(dtype), self.probe_points.to(dtype),
-                               self.probe_values.to(dtype), self.probe_noise)
+                               self.probe_values.to(dtype), self.probe_noise, walls)
+
+    def with_walls(self) -> "TrainingProblem":
+        """The same problem with the scene's wall points (:func:`pinn.residuals.wall_points`)."""
+        points = torch.as_tensor(wall_points(self.scene), dtype=self.collocation.dtype,
+                                 device=self.collocation.device)
+        return dataclasses.replace(self, wall_points=points)
 
     @property
     def temperature_weight(self) -> torch.Tensor:
@@ -513,7 +548,7 @@ def physics_losses(model: GranularPINN, points: torch.Tensor, scene: Scene,
 LOCAL_SCALE_FLOOR = 0.1
 
 
-def locally_scaled(residuals_of):
+def locally_scaled(residuals_of, bands: int | None = None):
     """``residuals_of`` with each point's residual reweighted by the size of its own
     equation's terms there (``residual_scaling = "local"``).
 
@@ -532,7 +567,13 @@ def locally_scaled(residuals_of):
     residual that is the same fraction of its local terms everywhere then costs what it
     costs under the global scale, so the balance with the data term is kept while every
     region's relative residual counts alike. The floor keeps points where every term
-    vanishes (u_x on the axis) from taking the weight."""
+    vanishes (u_x on the axis) from taking the weight.
+
+    With ``bands`` (``residual_scaling = "band"``), s_i / S is replaced by its RMS over the
+    step's points in i's z-band, one of ``bands`` of equal height over the channel: each
+    band's residual counts relative to its own terms, as above, while within a band the
+    wall and the core keep their global proportion (pointwise scaling also lifts the
+    points where every term is small, the axis and the cold core)."""
 
     def scaled(model, points, scene, *, terms: bool = False):
         if terms:
@@ -545,12 +586,23 @@ def locally_scaled(residuals_of):
             residual = sum(values[1:], values[0])
             with torch.no_grad():
                 size = torch.stack([value.abs() for value in values]).amax(dim=0) / scales[equation]
+                if bands:
+                    size = band_rms(size, points[:, 1] / scene.geometry.height, bands)
                 sigma = size + LOCAL_SCALE_FLOOR * size.pow(2).mean().sqrt()
                 weight = sigma.pow(2).mean() / sigma.pow(2)
             out[equation] = residual * weight.sqrt()
         return out
 
     return scaled
+
+
+def band_rms(values: torch.Tensor, height_fraction: torch.Tensor, bands: int) -> torch.Tensor:
+    """At each point, the RMS of ``values`` over the points in its band: the band of
+    ``height_fraction`` (z / H, in [0, 1]) among ``bands`` of equal height."""
+    band = (height_fraction * bands).long().clamp(0, bands - 1)
+    squares = torch.zeros(bands, dtype=values.dtype, device=values.device).index_add_(0, band, values.pow(2))
+    counts = torch.zeros(bands, dtype=values.dtype, device=values.device).index_add_(0, band, torch.ones_like(values))
+    return (squares / counts.clamp(min=1.0)).sqrt()[band]
 
 
 def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torch.Tensor]:
@@ -603,8 +655,12 @@ def noise_floor_spreads(problem: TrainingProblem) -> dict[str, float]:
 
 def loss_terms(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
                residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
-    """The physics terms at ``points`` and the data terms at the probes (no weights)."""
+    """The physics terms at ``points`` (with the wall conditions' where the problem has
+    wall points) and the data terms at the probes (no weights)."""
     terms = physics_losses(model, points, problem.scene, residuals_of)
+    if problem.wall_points is not None:
+        for equation, residual in jet_wall_residuals(model, problem.wall_points, problem.scene).items():
+            terms[f"loss_{equation}"] = terms[f"loss_{equation}"] + (residual ** 2).mean()
     terms.update(data_losses(model, problem))
     return terms
 
@@ -1014,9 +1070,13 @@ def train(
     n_collocation = problem.collocation.shape[0]
     batch = preset.batch_size if preset.batch_size and preset.batch_size < n_collocation else None
 
+    if preset.walls:
+        problem = problem.with_walls()
     residuals_of = RESIDUAL_FUNCTIONS[budget.residuals]
     if preset.residual_scaling == "local":
         residuals_of = locally_scaled(residuals_of)
+    elif preset.residual_scaling == "band":
+        residuals_of = locally_scaled(residuals_of, bands=preset.residual_bands)
     elif preset.residual_scaling != "global":
         raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
     compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)

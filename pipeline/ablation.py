@@ -309,8 +309,17 @@ GROUPS = {
                   "(2 s_x^2 - 1, s_z), u_x = s_x N_0) in place of the two-pass average (`mirror`, "
                   "whose rows are in `mirrorpairs`).",
     "noisemirroreven": "As `noisemirrorpairs`, the one-pass mirror (`mirroreven`) over the noisy recipe.",
-    "twoheights": "heights2 (the paper's two probe heights), noise-free: the one-pass mirror (`mirroreven`) "
-                 "over the noise-free recipe (`fast+lbfgs64+soap`), judged by the pairs split.",
+    "twoheights": "heights2 (the paper's two probe heights), noise-free: the one-pass mirror (`mirroreven`), "
+                  "the z-band residual scale (`bandres`) and the scene's wall conditions as residuals "
+                  "(`walls`) over the noise-free recipe (`fast+lbfgs64+soap`), "
+                  "judged by the pairs split. Its held-out probes lie on the two supervised rows, so no "
+                  "split sees the development between them: the full field there is shown, never used.",
+    "bandheight": "heights8, noise-free: each equation's residual over its z-band's own terms (`bandres`, 16 "
+                  "bands of equal height) over the noise-free recipe (`fast+lbfgs64+soap`), judged by the "
+                  "height split, seeds 0 and 2 (held out z = 0.11325 m in the entry region and 0.42225 m in "
+                  "the widest gap of the developed flow; both named before any run).",
+    "wallsheight": "As `bandheight`, the scene's wall conditions as residuals (`walls`: no slip and adiabatic "
+                   "walls for `pipe_coarse`; beyond the paper, whose problem has no boundary conditions).",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
 }

@@ -543,6 +543,38 @@ def test_local_residual_scaling_by_hand():
         assert np.allclose((scaled[eq] / scale[eq]).numpy(), [0.5, 1.0], rtol=1e-6)
 
 
+def test_band_residual_scaling_by_hand():
+    """Four points, two bands of z: mass sizes 1, 0.5 (band 0) and 0.01, 0.02 (band 1), in
+    units of S, residuals 10 % of each. Band RMS 0.790569, 0.0158114; sigma = band RMS
+    + 0.1 rms = 0.846482, 0.0717243; w = mean(sigma^2) / sigma^2 = 0.503590, 70.1424; so
+    the residuals 0.1, 0.05, 0.001, 0.002 S become 0.0709641, 0.0354820, 0.00837510,
+    0.0167502 S: within a band the proportion stays (x2), across bands the small band
+    now weighs 0.0138 of the large one per point, not 1e-4."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+    size = torch.tensor([1.0, 0.5, 0.01, 0.02])
+
+    def four_point_terms(model, points, scene, *, terms=False):
+        return {"mass": {"flux_x": size * scale["mass"], "flux_z": -0.9 * size * scale["mass"]},
+                **{eq: {"a": torch.full((4,), 2.0) * scale[eq], "b": torch.full((4,), -1.5) * scale[eq]}
+                   for eq in ("momentum_x", "momentum_z", "energy")}}
+
+    height = scene.geometry.height
+    points = torch.tensor([[0.0, 0.1], [0.01, 0.2], [0.0, 0.7], [-0.01, 0.8]]) * torch.tensor([1.0, height])
+    scaled = training.locally_scaled(four_point_terms, bands=2)(None, points, scene)
+    assert np.allclose((scaled["mass"] / scale["mass"]).numpy(), [0.0709641, 0.0354820, 0.0083751, 0.0167502],
+                       rtol=1e-5)
+    for eq in ("momentum_x", "momentum_z", "energy"):
+        assert np.allclose((scaled[eq] / scale[eq]).numpy(), 0.5, rtol=1e-6)
+
+
+def test_band_rms_of_each_points_band():
+    """z / H = 1 (the top face) belongs to the last band; an empty band costs nothing."""
+    values = torch.tensor([3.0, 4.0, 2.0, 0.0])
+    rms = training.band_rms(values, torch.tensor([0.0, 0.3, 1.0, 0.99]), bands=3)
+    assert torch.allclose(rms, torch.tensor([12.5 ** 0.5, 12.5 ** 0.5, 2.0 ** 0.5, 2.0 ** 0.5]))
+
+
 def test_local_residual_scaling_is_recorded_in_the_settings():
     """The preset option reaches the loss: a few steps with it give other weights than
     without, and the budget's settings name it (runs without keep their keys)."""
@@ -564,6 +596,63 @@ def test_local_residual_scaling_changes_the_training_and_lowers_its_loss(monkeyp
     assert not same_weights(plain, scaled)
     log = result.state["history"]["log"]
     assert log["loss"][-1] < log["loss"][7]
+
+
+def test_band_residual_scaling_changes_the_training(monkeypatch):
+    band = dataclasses.replace(BASE, name="band", residual_scaling="band", residual_bands=4)
+    local = dataclasses.replace(BASE, name="local", residual_scaling="local")
+    plain, _ = run(BASE, monkeypatch)
+    banded, result = run(band, monkeypatch)
+    pointwise, _ = run(local, monkeypatch)
+    assert not same_weights(banded, plain) and not same_weights(banded, pointwise)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+
+
+def test_wall_conditions_change_the_training_and_are_met_closer(monkeypatch):
+    """``walls``: the scene's no-slip, adiabatic walls as residuals. Off, the training is
+    the recipe's (the method-off tests); on, another trajectory, whose network meets the
+    no-slip condition closer than the same steps without it."""
+    from pinn.residuals import jet_wall_residuals
+
+    walled_preset = dataclasses.replace(BASE, name="walls", walls=True)
+    plain, _ = run(BASE, monkeypatch)
+    walled, result = run(walled_preset, monkeypatch)
+    assert not same_weights(plain, walled)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    problem = small_problem().with_walls()
+
+    def wall_misfit(model):
+        with torch.no_grad():
+            return float((jet_wall_residuals(model, problem.wall_points, SCENE)["momentum_z"] ** 2).mean())
+
+    assert wall_misfit(walled) < 0.97 * wall_misfit(plain)
+
+
+def test_the_wall_conditions_join_the_loss_of_the_equation_they_close():
+    """Each wall residual adds the mean of its squares to its equation's term; the
+    continuity and data terms are untouched."""
+    from pinn.residuals import jet_wall_residuals
+
+    problem = small_problem()
+    model = small_model(BASE, problem).double()
+    points = problem.collocation[:32]
+    with torch.no_grad():
+        plain = training.loss_terms(model, problem, points)
+        walled = training.loss_terms(model, problem.with_walls(), points)
+        wall = jet_wall_residuals(model, problem.with_walls().wall_points, SCENE)
+    for equation in ("momentum_x", "momentum_z", "energy"):
+        added = float(walled[f"loss_{equation}"] - plain[f"loss_{equation}"])
+        assert added > 0.0 and math.isclose(added, float((wall[equation] ** 2).mean()), rel_tol=1e-9)
+    for name in ("loss_mass", "loss_data"):
+        assert torch.equal(walled[name], plain[name])
+
+
+def test_the_wall_points_follow_the_problem_precision():
+    problem = small_problem().with_walls()
+    assert problem.wall_points.shape == (2 * SCENE.grid.nz, 2)
+    assert set(np.abs(problem.wall_points[:, 0].numpy())) == {0.5 * SCENE.geometry.width}
+    assert problem.to(torch.float32).wall_points.dtype == torch.float32
+    assert small_problem().to(torch.float32).wall_points is None
 
 
 def test_an_unknown_residual_scaling_is_named(monkeypatch):

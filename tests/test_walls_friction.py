@@ -6,10 +6,13 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from cfd import closures, solver
 from cfd.errors import BadInput
 from cfd.scene import Friction, load_scene, parse_scene
+from pinn.network import Fields, GranularPINN
+from pinn.residuals import AutogradCalculus, autograd_wall_residuals, jet_wall_residuals, wall_points, wall_residuals
 
 BASE = load_scene("pipe_tiny")
 
@@ -170,3 +173,97 @@ def test_backends_agree_with_slip_walls_and_friction():
     for name in solver.PRIMARY:
         scale = max(float(np.abs(theirs.mean[name]).max()), FLOORS.get(name, 0.0))
         np.testing.assert_allclose(ours.mean[name], theirs.mean[name], rtol=0, atol=1e-8 * scale)
+
+
+# -- the wall conditions as PINN residuals (the ``walls`` preset method) --------------------
+def _wall_network(scene, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    model = GranularPINN.for_scene(scene, generator=generator, hidden_layers=3, hidden_width=20).double()
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.bias.copy_(0.3 * torch.randn(layer.bias.shape, generator=generator, dtype=torch.float64))
+        model.layers[-1].bias[1] += 1.0
+        model.layers[-1].bias[3] -= 3.0
+    return model
+
+
+WALL_SCENES = {
+    "no-slip": BASE,
+    "free-slip": dataclasses.replace(BASE, walls=walls("free-slip")),
+    "johnson-jackson": load_scene("stability_johnson_jackson"),
+    "johnson-jackson with friction": dataclasses.replace(
+        load_scene("stability_hopper_like"), friction=Friction(model="johnson-jackson", angle=28.5, eps_min=0.1)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(WALL_SCENES))
+def test_wall_residual_jets_match_nested_autograd(name):
+    scene = WALL_SCENES[name]
+    model = _wall_network(scene)
+    points = torch.tensor(wall_points(scene)[::7], dtype=torch.float64)
+    jet, reference = jet_wall_residuals(model, points, scene), autograd_wall_residuals(model, points, scene)
+    assert set(jet) == {"momentum_x", "momentum_z", "energy"}
+    for equation in jet:
+        scale = float(reference[equation].detach().abs().max())
+        assert scale > 0.0 and float((jet[equation] - reference[equation]).detach().abs().max()) <= 1e-10 * scale
+
+
+def _fields_of(points, u_z, theta, eps=0.3):
+    """Fields of closed forms in x at ``points`` (requires_grad), for autograd."""
+    x = points[:, 0]
+    return Fields(0.0 * x, u_z(x), eps + 0.0 * x, theta(x))
+
+
+def _wall_residuals_of(scene, u_z, theta, eps=0.3):
+    points = torch.tensor(wall_points(scene), dtype=torch.float64, requires_grad=True)
+    fields = _fields_of(points, u_z, theta, eps)
+    return wall_residuals(fields, torch.sign(points[:, 0]).detach(), scene, AutogradCalculus(points))
+
+
+def test_wall_residuals_vanish_on_fields_that_meet_the_condition():
+    """No slip: u_z = 0 at the walls; free slip and adiabatic: zero normal gradients at
+    the walls (even fields flat there), whatever the values."""
+    half = 0.5 * BASE.geometry.width
+    no_slip = _wall_residuals_of(BASE, lambda x: 2.0 * (1.0 - (x / half) ** 2), lambda x: 0.01 + 0.0 * x)
+    assert float(no_slip["momentum_z"].abs().max()) < 1e-15
+    assert float(no_slip["momentum_x"].abs().max()) == 0.0 and float(no_slip["energy"].abs().max()) == 0.0
+    free = _wall_residuals_of(WALL_SCENES["free-slip"], lambda x: 1.5 + ((x / half) ** 2 - 1.0) ** 2,
+                              lambda x: 0.05 + 0.02 * ((x / half) ** 2 - 1.0) ** 2)
+    assert float(free["momentum_z"].abs().max()) < 1e-15 and float(free["energy"].abs().max()) < 1e-15
+
+
+def test_wall_residuals_read_the_outward_normal():
+    """An even field hotter towards both walls gives the same positive adiabatic
+    residual k dTh/dn at x = -W/2 and +W/2 (the outward normal flips with the wall), and
+    a no-slip residual that is u_z / u0 at both."""
+    half = 0.5 * BASE.geometry.width
+    out = _wall_residuals_of(BASE, lambda x: 0.2 + 0.0 * x, lambda x: 0.01 + 0.04 * (x / half) ** 2)
+    energy, left, right = out["energy"], slice(0, BASE.grid.nz), slice(BASE.grid.nz, None)
+    assert float(energy.min()) > 0.0 and torch_allclose(energy[left], energy[right])
+    assert torch_allclose(out["momentum_z"], 0.2 / BASE.inlet.u_z + 0.0 * energy)
+
+
+def torch_allclose(a, b):
+    return bool(torch.allclose(a, b, rtol=1e-13, atol=0.0))
+
+
+def test_johnson_jackson_wall_residual_limits():
+    """Specularity 0 is the free-slip residual; with elastic walls (e_w = 1, no wall
+    dissipation) and no slip to heat them, the Johnson-Jackson energy flux is the
+    adiabatic one; with slip, the heating C u_z^2 lowers the residual of a flat Theta by
+    exactly that power, in units of rho u0^3."""
+    half = 0.5 * BASE.geometry.width
+    u_z = lambda x: 1.0 + 0.5 * (1.0 - (x / half) ** 2)  # noqa: E731 - closed forms of x
+    theta = lambda x: 0.02 + 0.01 * (x / half) ** 2  # noqa: E731
+    free = _wall_residuals_of(WALL_SCENES["free-slip"], u_z, theta)
+    jj0 = _wall_residuals_of(dataclasses.replace(BASE, walls=walls("johnson-jackson", "johnson-jackson", 0.0),
+                                                 material=dataclasses.replace(BASE.material, wall_restitution=1.0)),
+                             u_z, theta)
+    for equation in free:
+        assert torch_allclose(jj0[equation], free[equation]), equation
+    jj = dataclasses.replace(BASE, walls=walls("johnson-jackson", "johnson-jackson", 0.5),
+                             material=dataclasses.replace(BASE.material, wall_restitution=1.0))
+    flat = _wall_residuals_of(jj, u_z, lambda x: 0.02 + 0.0 * x)
+    slip = closures.wall_slip_coefficient(0.3, 0.02, jj.material, 0.5)
+    rho, u0 = jj.material.particle_density, jj.inlet.u_z
+    assert np.allclose(flat["energy"].detach().numpy(), -slip * 1.0 / (rho * u0 ** 3), rtol=1e-12)
