@@ -279,10 +279,10 @@ METHOD_VARIANTS = {
     # the scene's wall conditions as residuals (beyond the paper: it has no boundary
     # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =
     # 0.11325 m held out 0.0416 -> 0.0484 (+16 %), z = 0.42225 m 0.204 -> 0.204 (+0 %; u_z
-    # 0.088 -> 0.053, the others worse); from heights2 (twoheights, shown only) the wall
-    # layer stops slipping (first-column u_z 0.02-0.10 m/s above z = 0.05 m, reference
-    # 0.06-0.23) but stays cold (theta_s 0.004-0.03 against 0.17-0.31), and the full field
-    # moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850.
+    # 0.088 -> 0.053, the others worse); from heights2 (twoheights, shown only), over z =
+    # 0.05-0.4 m, the wall layer stops slipping (first-column u_z 0.02-0.10 m/s, reference
+    # 0.06-0.23) but stays cold (theta_s 0.004-0.03, reference 0.17-0.31), and the full
+    # field moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850.
     "walls": {"walls": True},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
