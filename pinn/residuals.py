@@ -267,10 +267,14 @@ def jet_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, *, te
     return steady_residuals(model.forward_jets(points), scene, JET_CALCULUS, terms=terms)
 
 
+def _tracked(points: torch.Tensor) -> torch.Tensor:
+    """``points`` as a leaf that autograd differentiates with respect to."""
+    return points if points.requires_grad else points.detach().clone().requires_grad_(True)
+
+
 def autograd_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene, *, terms: bool = False):
     """The same residuals with nested reverse-mode autograd: the reference."""
-    if not points.requires_grad:
-        points = points.detach().clone().requires_grad_(True)
+    points = _tracked(points)
     return steady_residuals(model(points), scene, AutogradCalculus(points), terms=terms)
 
 
@@ -281,8 +285,7 @@ def jet_wall_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene) 
 
 def autograd_wall_residuals(model: GranularPINN, points: torch.Tensor, scene: Scene) -> dict:
     """The same with reverse-mode autograd: the reference."""
-    if not points.requires_grad:
-        points = points.detach().clone().requires_grad_(True)
+    points = _tracked(points)
     return wall_residuals(model(points), torch.sign(points[:, 0]).detach(), scene, AutogradCalculus(points))
 
 

@@ -518,8 +518,9 @@ class TrainingProblem:
     def to(self, dtype: torch.dtype) -> "TrainingProblem":
         """The same problem with its tensors in ``dtype``."""
         walls = None if self.wall_points is None else self.wall_points.to(dtype)
-        return TrainingProblem(self.scene, self.collocation.to(dtype), self.probe_points.to(dtype),
-                               self.probe_values.to(dtype), self.probe_noise, walls)
+        return dataclasses.replace(self, collocation=self.collocation.to(dtype),
+                                   probe_points=self.probe_points.to(dtype),
+                                   probe_values=self.probe_values.to(dtype), wall_points=walls)
 
     def with_walls(self) -> "TrainingProblem":
         """The same problem with the scene's wall points (:func:`pinn.residuals.wall_points`)."""

@@ -13,9 +13,9 @@ import torch
 from cfd.scene import Effects, Friction, load_scene
 from pinn.jets import Jet
 from pinn.network import Fields, GranularPINN
-from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, axis_derivatives,
-                            finite_difference_residuals,
-                            jet_residuals, residual_scales, steady_residuals)
+from pinn.residuals import (EQUATIONS, JET_CALCULUS, autograd_residuals, autograd_wall_residuals,
+                            axis_derivatives, finite_difference_residuals, jet_residuals, jet_wall_residuals,
+                            residual_scales, steady_residuals, wall_points)
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 BASE = load_scene("pipe")
@@ -91,6 +91,28 @@ def test_frictional_stress_jets_match_nested_autograd(model_name, eps_min):
         for term, values in plain[equation].items():
             assert torch.equal(values.detach() if isinstance(values, torch.Tensor) else values.value.detach(),
                                _value(by_jets[equation][term])), f"{equation} {term} changed by friction"
+
+
+#: One scene per wall model the PINN's wall residuals build.
+WALL_SCENES = {
+    "no-slip": BASE,
+    "free-slip": dataclasses.replace(BASE, walls=dataclasses.replace(BASE.walls, velocity="free-slip")),
+    "johnson-jackson": load_scene("stability_johnson_jackson"),
+    "johnson-jackson with friction": dataclasses.replace(
+        load_scene("stability_hopper_like"), friction=Friction(model="johnson-jackson", angle=28.5, eps_min=0.1)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(WALL_SCENES))
+def test_wall_residual_jets_match_nested_autograd(name):
+    scene = WALL_SCENES[name]
+    model = random_network(3)
+    points = torch.tensor(wall_points(scene)[::7], dtype=torch.float64)
+    jet, reference = jet_wall_residuals(model, points, scene), autograd_wall_residuals(model, points, scene)
+    assert set(jet) == {"momentum_x", "momentum_z", "energy"}
+    for equation in jet:
+        scale = float(reference[equation].detach().abs().max())
+        assert scale > 0.0 and float((jet[equation] - reference[equation]).detach().abs().max()) <= 1e-10 * scale
 
 
 def _value(item):

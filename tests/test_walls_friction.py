@@ -11,8 +11,8 @@ import torch
 from cfd import closures, solver
 from cfd.errors import BadInput
 from cfd.scene import Friction, load_scene, parse_scene
-from pinn.network import Fields, GranularPINN
-from pinn.residuals import AutogradCalculus, autograd_wall_residuals, jet_wall_residuals, wall_points, wall_residuals
+from pinn.network import Fields
+from pinn.residuals import AutogradCalculus, wall_points, wall_residuals
 
 BASE = load_scene("pipe_tiny")
 
@@ -176,36 +176,8 @@ def test_backends_agree_with_slip_walls_and_friction():
 
 
 # -- the wall conditions as PINN residuals (the ``walls`` preset method) --------------------
-def _wall_network(scene, seed=0):
-    generator = torch.Generator().manual_seed(seed)
-    model = GranularPINN.for_scene(scene, generator=generator, hidden_layers=3, hidden_width=20).double()
-    with torch.no_grad():
-        for layer in model.layers:
-            layer.bias.copy_(0.3 * torch.randn(layer.bias.shape, generator=generator, dtype=torch.float64))
-        model.layers[-1].bias[1] += 1.0
-        model.layers[-1].bias[3] -= 3.0
-    return model
-
-
-WALL_SCENES = {
-    "no-slip": BASE,
-    "free-slip": dataclasses.replace(BASE, walls=walls("free-slip")),
-    "johnson-jackson": load_scene("stability_johnson_jackson"),
-    "johnson-jackson with friction": dataclasses.replace(
-        load_scene("stability_hopper_like"), friction=Friction(model="johnson-jackson", angle=28.5, eps_min=0.1)),
-}
-
-
-@pytest.mark.parametrize("name", sorted(WALL_SCENES))
-def test_wall_residual_jets_match_nested_autograd(name):
-    scene = WALL_SCENES[name]
-    model = _wall_network(scene)
-    points = torch.tensor(wall_points(scene)[::7], dtype=torch.float64)
-    jet, reference = jet_wall_residuals(model, points, scene), autograd_wall_residuals(model, points, scene)
-    assert set(jet) == {"momentum_x", "momentum_z", "energy"}
-    for equation in jet:
-        scale = float(reference[equation].detach().abs().max())
-        assert scale > 0.0 and float((jet[equation] - reference[equation]).detach().abs().max()) <= 1e-10 * scale
+# (jets against nested autograd: tests/test_residuals.py, beside the equations' own)
+FREE_SLIP = dataclasses.replace(BASE, walls=walls("free-slip"))
 
 
 def _fields_of(points, u_z, theta, eps=0.3):
@@ -227,7 +199,7 @@ def test_wall_residuals_vanish_on_fields_that_meet_the_condition():
     no_slip = _wall_residuals_of(BASE, lambda x: 2.0 * (1.0 - (x / half) ** 2), lambda x: 0.01 + 0.0 * x)
     assert float(no_slip["momentum_z"].abs().max()) < 1e-15
     assert float(no_slip["momentum_x"].abs().max()) == 0.0 and float(no_slip["energy"].abs().max()) == 0.0
-    free = _wall_residuals_of(WALL_SCENES["free-slip"], lambda x: 1.5 + ((x / half) ** 2 - 1.0) ** 2,
+    free = _wall_residuals_of(FREE_SLIP, lambda x: 1.5 + ((x / half) ** 2 - 1.0) ** 2,
                               lambda x: 0.05 + 0.02 * ((x / half) ** 2 - 1.0) ** 2)
     assert float(free["momentum_z"].abs().max()) < 1e-15 and float(free["energy"].abs().max()) < 1e-15
 
@@ -255,7 +227,7 @@ def test_johnson_jackson_wall_residual_limits():
     half = 0.5 * BASE.geometry.width
     u_z = lambda x: 1.0 + 0.5 * (1.0 - (x / half) ** 2)  # noqa: E731 - closed forms of x
     theta = lambda x: 0.02 + 0.01 * (x / half) ** 2  # noqa: E731
-    free = _wall_residuals_of(WALL_SCENES["free-slip"], u_z, theta)
+    free = _wall_residuals_of(FREE_SLIP, u_z, theta)
     jj0 = _wall_residuals_of(dataclasses.replace(BASE, walls=walls("johnson-jackson", "johnson-jackson", 0.0),
                                                  material=dataclasses.replace(BASE.material, wall_restitution=1.0)),
                              u_z, theta)
