@@ -118,7 +118,9 @@ class Preset:
       the scene, :func:`pinn.residuals.residual_scales`), "local", each point's residual
       also over the size of its own equation's terms there (:func:`locally_scaled`), or
       "band", over that size's RMS in the point's z-band, one of ``residual_bands`` of
-      equal height (:func:`locally_scaled` with ``bands``).
+      equal height (:func:`locally_scaled` with ``bands``), or "temperature" and
+      "kinetic", the energy residual alone over the network's own theta_s or eps_s
+      sqrt(theta_s) at each point (:func:`energy_scaled`).
     * ``walls``: the scene's wall conditions as residuals at both walls, every row of
       the grid each step (:func:`pinn.residuals.wall_residuals`, order-1 jets whatever
       the budget's engine), each added to the loss of the equation it closes as the mean
@@ -276,6 +278,25 @@ METHOD_VARIANTS = {
     # heights2 (twoheights, shown only: its held-out probes lie on the two rows) the full
     # field's u_z went 0.248 -> 0.391.
     "bandres": {"residual_scaling": "band"},
+    # the energy residual over the network's own local temperature (energy_scaled).
+    # Measured, not kept (ablation_pipe.md, thetaheight, thetatwo; pipe_coarse, 9000
+    # iterations over fast+lbfgs64+soap): heights8, the height split, z = 0.11325 m held
+    # out 0.0416 -> 0.0363 (-13 %, every quantity better), z = 0.42225 m 0.204 -> 0.198
+    # (-3 %, inside the margin), -8 % over both, inside the 10 % margin. From heights2
+    # (shown only) it does not warm the wall layer it was meant for: over z = 0.05-0.4 m
+    # the first column's theta_s 0.005-0.055 (without it 0.016-0.093; reference
+    # 0.17-0.31), and with the walls' conditions 0.002-0.019; full field u_z 0.248 ->
+    # 0.266, eps_s 0.414 -> 0.394, theta_s 0.848 -> 0.865. The full-grid height split
+    # was started and stopped for time (its base row: below, at the ablation's note).
+    "thetares": {"residual_scaling": "temperature"},
+    # the energy residual over the network's own eps_s sqrt(theta_s) (energy_scaled).
+    # Measured, not kept (ablation_pipe.md, kineticheight, kinetictwo; as thetares):
+    # heights8, the height split, z = 0.11325 m held out 0.0416 -> 0.0415 (-0 %). From
+    # heights2 (shown only) the wall layer empties further (eps_s 0.003-0.006 at z = 0.2 m
+    # over the first three columns, 0.013 without) and stays cold (first column theta_s
+    # 0.006-0.065 over z = 0.05-0.4 m); full field u_z 0.248 -> 0.246, eps_s 0.414 ->
+    # 0.411, theta_s 0.848 -> 0.858.
+    "kineticres": {"residual_scaling": "kinetic"},
     # the scene's wall conditions as residuals (beyond the paper: it has no boundary
     # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =
     # 0.11325 m held out 0.0416 -> 0.0484 (+16 %), z = 0.42225 m 0.204 -> 0.204 (+0 %; u_z
@@ -593,6 +614,55 @@ def locally_scaled(residuals_of, bands: int | None = None):
                 weight = sigma.pow(2).mean() / sigma.pow(2)
             out[equation] = residual * weight.sqrt()
         return out
+
+    return scaled
+
+
+#: What each energy-residual scaling of :func:`energy_scaled` divides by, from the
+#: network's own fields at the point.
+ENERGY_SIZES = {
+    "temperature": lambda fields: fields.theta_s,
+    "kinetic": lambda fields: fields.eps_s.clamp(min=0.0) * fields.theta_s.clamp(min=0.0).sqrt(),
+}
+
+
+def energy_scaled(residuals_of, size: str = "temperature"):
+    """``residuals_of`` with each point's energy residual reweighted by a size of the
+    network's own fields there; the other equations unchanged. ``size`` "temperature"
+    (``residual_scaling = "temperature"``) divides by theta_s, "kinetic"
+    (``residual_scaling = "kinetic"``) by eps_s sqrt(theta_s).
+
+    Why: every term of the energy balance carries a power of Theta (production through
+    mu_s ~ sqrt(Theta), dissipation ~ Theta^1.5, conduction through k_s ~ sqrt(Theta)), so a
+    region the network holds cold leaves a small residual at the global scale rho u0^3 / L
+    whatever its balance. From two probe heights (``heights2``) the PINN's wall layer
+    stays cold (theta_s 0.004-0.009 against the reference's 0.18-0.38, over z = 0.05-0.4 m,
+    with the walls' conditions on), so no solids migrate to the axis. Divided by Theta, the
+    balance reads per unit of temperature: the shear production, ~ |grad u|^2 / sqrt(Theta),
+    grows where the layer is cold. The layer is nearly empty too (eps_s 0.008-0.013 at z =
+    0.2 m against the reference's 0.02, where the network's own energy residual is its
+    unbalanced production, 1e-4-1e-3 of the global scale): divided by eps_s sqrt(Theta),
+    the scale of the kinetic viscosity's share per unit of solids, the production of an
+    empty, cold, sheared layer no longer vanishes with it. The energy residual r_i is
+    multiplied by sqrt(w_i),
+
+        w_i = mean_j(sigma_j^2) / sigma_i^2,  sigma_i = s_i + LOCAL_SCALE_FLOOR rms_j(s_j),
+
+    s_i the size at point i, no gradient through w (the normalisation of
+    :func:`locally_scaled`: a residual in proportion to the size costs what it costs under
+    the global scale). One more forward pass of the network a step, without a graph."""
+    size_of = ENERGY_SIZES[size]
+
+    def scaled(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError("energy-scaled residuals have no separate terms")
+        residuals = dict(residuals_of(model, points, scene))
+        with torch.no_grad():
+            sizes = size_of(model(points))
+            sigma = sizes + LOCAL_SCALE_FLOOR * sizes.pow(2).mean().sqrt()
+            weight = sigma.pow(2).mean() / sigma.pow(2)
+        residuals["energy"] = residuals["energy"] * weight.sqrt()
+        return residuals
 
     return scaled
 
@@ -1078,6 +1148,8 @@ def train(
         residuals_of = locally_scaled(residuals_of)
     elif preset.residual_scaling == "band":
         residuals_of = locally_scaled(residuals_of, bands=preset.residual_bands)
+    elif preset.residual_scaling in ENERGY_SIZES:
+        residuals_of = energy_scaled(residuals_of, preset.residual_scaling)
     elif preset.residual_scaling != "global":
         raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
     compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)

@@ -320,6 +320,15 @@ GROUPS = {
                   "the widest gap of the developed flow; both named before any run).",
     "wallsheight": "As `bandheight`, the scene's wall conditions as residuals (`walls`: no slip and adiabatic "
                    "walls for `pipe_coarse`; beyond the paper, whose problem has no boundary conditions).",
+    "thetaheight": "As `bandheight`, the energy residual over the network's own granular temperature at each "
+                   "point (`thetares`; the other equations keep the global scale).",
+    "thetatwo": "As `twoheights` (shown only: its held-out probes lie on the two supervised rows), the "
+                "energy residual over the network's own temperature (`thetares`), alone and with the "
+                "scene's wall conditions (`walls+thetares`).",
+    "kineticheight": "As `bandheight`, the energy residual over the network's own eps_s sqrt(theta_s) at each "
+                     "point (`kineticres`; the other equations keep the global scale).",
+    "kinetictwo": "As `thetatwo`, the energy residual over the network's own eps_s sqrt(theta_s) "
+                  "(`kineticres`).",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
 }

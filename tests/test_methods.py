@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import types
 
 import numpy as np
 import pytest
@@ -566,6 +567,66 @@ def test_band_residual_scaling_by_hand():
                        rtol=1e-5)
     for eq in ("momentum_x", "momentum_z", "energy"):
         assert np.allclose((scaled[eq] / scale[eq]).numpy(), 0.5, rtol=1e-6)
+
+
+def test_temperature_residual_scaling_by_hand():
+    """Two points whose network temperatures are 0.4 and 0.004 (a hot and a cold layer):
+    sigma = Theta + 0.1 rms(Theta) = 0.4282850, 0.0322850; w = mean(sigma^2) / sigma^2 =
+    0.5028414, 88.48671 (the numbers of the local scaling, since Theta is in proportion to
+    its sizes); energy residuals of 10 % of 1 and 0.01 S become 0.0709113 S and
+    0.00940674 S: the cold point weighs 0.018 of the hot one, not 1e-4. The other
+    equations are what the residual function gave."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+
+    class Cold:
+        def __call__(self, points):
+            return types.SimpleNamespace(theta_s=torch.tensor([0.4, 0.004]))
+
+    def residuals(model, points, scene, *, terms=False):
+        return {"mass": torch.tensor([0.3, 0.2]), "momentum_x": torch.tensor([1.0, 2.0]),
+                "momentum_z": torch.tensor([-1.0, 0.5]), "energy": torch.tensor([0.1, 0.001]) * scale["energy"]}
+
+    scaled = training.energy_scaled(residuals)(Cold(), None, scene)
+    assert np.allclose((scaled["energy"] / scale["energy"]).numpy(), [0.0709113, 0.00940674], rtol=1e-5)
+    assert torch.equal(scaled["mass"], torch.tensor([0.3, 0.2]))
+    assert torch.equal(scaled["momentum_z"], torch.tensor([-1.0, 0.5]))
+
+
+def test_kinetic_residual_scaling_by_hand():
+    """An empty, cold layer (eps_s 0.01, theta_s 0.01) beside a dense, cooler core (eps_s
+    0.3, theta_s 0.0001): sizes eps sqrt(Theta) = 0.001, 0.003, so it is the layer that
+    gains weight, unlike the temperature scaling (which would favour the colder core).
+    sigma = 0.001 + 0.1 rms = 0.00122361, 0.00322361; w = 3.97033, 0.572039."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+
+    class Layer:
+        def __call__(self, points):
+            return types.SimpleNamespace(eps_s=torch.tensor([0.01, 0.3]), theta_s=torch.tensor([0.01, 1e-4]))
+
+    def residuals(model, points, scene, *, terms=False):
+        return {"mass": torch.tensor([0.3, 0.2]), "momentum_x": torch.tensor([1.0, 2.0]),
+                "momentum_z": torch.tensor([-1.0, 0.5]), "energy": torch.full((2,), 0.01) * scale["energy"]}
+
+    scaled = training.energy_scaled(residuals, "kinetic")(Layer(), None, scene)
+    assert np.allclose((scaled["energy"] / scale["energy"]).numpy(),
+                       [0.01 * 3.97033 ** 0.5, 0.01 * 0.572039 ** 0.5], rtol=1e-5)
+    assert torch.equal(scaled["momentum_x"], torch.tensor([1.0, 2.0]))
+
+
+def test_temperature_residual_scaling_changes_the_training(monkeypatch):
+    """Through train(): another trajectory than the global scale, finite losses, and the
+    budget's settings name it while runs without it keep their keys."""
+    thermal = dataclasses.replace(BASE, name="thermal", residual_scaling="temperature")
+    plain, _ = run(BASE, monkeypatch)
+    scaled, result = run(thermal, monkeypatch)
+    assert not same_weights(plain, scaled)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    assert training.variant_preset("fast", ("thetares",)).residual_scaling == "temperature"
+    kinetic, result = run(dataclasses.replace(BASE, name="kinetic", residual_scaling="kinetic"), monkeypatch)
+    assert not same_weights(kinetic, scaled) and not same_weights(kinetic, plain)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
 
 
 def test_band_rms_of_each_points_band():
