@@ -286,16 +286,21 @@ METHOD_VARIANTS = {
     # (shown only) it does not warm the wall layer it was meant for: over z = 0.05-0.4 m
     # the first column's theta_s 0.005-0.055 (without it 0.016-0.093; reference
     # 0.17-0.31), and with the walls' conditions 0.002-0.019; full field u_z 0.248 ->
-    # 0.266, eps_s 0.414 -> 0.394, theta_s 0.848 -> 0.865. The full-grid height split
-    # was started and stopped for time (its base row: below, at the ablation's note).
+    # 0.266, eps_s 0.414 -> 0.394, theta_s 0.848 -> 0.865. On the full pipe grid (heights8,
+    # 24000 iterations, the height split; ablation_pipe.md, thetafull) it helps on both
+    # splits: z = 0.11325 m held out 0.0344 -> 0.0261 (-24 %; held-out u_x -22 %, eps_s
+    # -14 %, theta_s -51 %, u_z +0 %), z = 0.42225 m 0.115 -> 0.0826 (-28 %; u_x -25 %,
+    # u_z -14 %, eps_s -21 %, theta_s -48 %). Not in the recipes yet: a recipe change
+    # remakes every committed run, and it has no reference it was never chosen on
+    # (pipe_glass) and no idle timing of its extra forward pass.
     "thetares": {"residual_scaling": "temperature"},
     # the energy residual over the network's own eps_s sqrt(theta_s) (energy_scaled).
     # Measured, not kept (ablation_pipe.md, kineticheight, kinetictwo; as thetares):
-    # heights8, the height split, z = 0.11325 m held out 0.0416 -> 0.0415 (-0 %). From
-    # heights2 (shown only) the wall layer empties further (eps_s 0.003-0.006 at z = 0.2 m
-    # over the first three columns, 0.013 without) and stays cold (first column theta_s
-    # 0.006-0.065 over z = 0.05-0.4 m); full field u_z 0.248 -> 0.246, eps_s 0.414 ->
-    # 0.411, theta_s 0.848 -> 0.858.
+    # heights8, the height split, z = 0.11325 m held out 0.0416 -> 0.0415 (-0 %), z =
+    # 0.42225 m 0.204 -> 0.204 (-0 %). From heights2 (shown only) the wall layer empties
+    # further (eps_s 0.003-0.006 at z = 0.2 m over the first three columns, 0.013 without)
+    # and stays cold (first column theta_s 0.006-0.065 over z = 0.05-0.4 m); full field
+    # u_z 0.248 -> 0.246, eps_s 0.414 -> 0.411, theta_s 0.848 -> 0.858.
     "kineticres": {"residual_scaling": "kinetic"},
     # the scene's wall conditions as residuals (beyond the paper: it has no boundary
     # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =
@@ -650,7 +655,9 @@ def energy_scaled(residuals_of, size: str = "temperature"):
 
     s_i the size at point i, no gradient through w (the normalisation of
     :func:`locally_scaled`: a residual in proportion to the size costs what it costs under
-    the global scale). One more forward pass of the network a step, without a graph."""
+    the global scale). One more forward pass of the network a step, without a graph.
+    Measured: neither size warms that layer (:data:`METHOD_VARIANTS`, thetares and
+    kineticres)."""
     size_of = ENERGY_SIZES[size]
 
     def scaled(model, points, scene, *, terms: bool = False):

@@ -325,6 +325,10 @@ GROUPS = {
     "thetatwo": "As `twoheights` (shown only: its held-out probes lie on the two supervised rows), the "
                 "energy residual over the network's own temperature (`thetares`), alone and with the "
                 "scene's wall conditions (`walls+thetares`).",
+    "thetafull": "On the paper's 80 x 560 grid (scene `pipe`), heights8, noise-free: the energy residual over "
+                 "the network's own temperature (`thetares`) over the noise-free recipe (`fast+lbfgs64+soap`), "
+                 "24000 iterations, judged by the height split, seeds 0 and 2 (z = 0.11325 m and 0.42225 m "
+                 "held out, as `bandheight`).",
     "kineticheight": "As `bandheight`, the energy residual over the network's own eps_s sqrt(theta_s) at each "
                      "point (`kineticres`; the other equations keep the global scale).",
     "kinetictwo": "As `thetatwo`, the energy residual over the network's own eps_s sqrt(theta_s) "
