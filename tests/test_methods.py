@@ -615,9 +615,10 @@ def test_kinetic_residual_scaling_by_hand():
     assert torch.equal(scaled["momentum_x"], torch.tensor([1.0, 2.0]))
 
 
-def test_temperature_residual_scaling_changes_the_training(monkeypatch):
-    """Through train(): another trajectory than the global scale, finite losses, and the
-    budget's settings name it while runs without it keep their keys."""
+def test_energy_residual_scalings_change_the_training(monkeypatch):
+    """Through train(): the temperature and the kinetic scalings each give another
+    trajectory than the global scale and than each other, with finite losses; the method
+    ``thetares`` names the temperature scaling."""
     thermal = dataclasses.replace(BASE, name="thermal", residual_scaling="temperature")
     plain, _ = run(BASE, monkeypatch)
     scaled, result = run(thermal, monkeypatch)
