@@ -290,9 +290,11 @@ METHOD_VARIANTS = {
     # 24000 iterations, the height split; ablation_pipe.md, thetafull) it helps on both
     # splits: z = 0.11325 m held out 0.0344 -> 0.0261 (-24 %; held-out u_x -22 %, eps_s
     # -14 %, theta_s -51 %, u_z +0 %), z = 0.42225 m 0.115 -> 0.0826 (-28 %; u_x -25 %,
-    # u_z -14 %, eps_s -21 %, theta_s -48 %). Not in the recipes yet: a recipe change
-    # remakes every committed run, and it has no reference it was never chosen on
-    # (pipe_glass) and no idle timing of its extra forward pass.
+    # u_z -14 %, eps_s -21 %, theta_s -48 %); its extra forward pass costs 2-3 % a step
+    # (idle, one thread, 2048 points, compiled). On pipe_glass, a reference it was never
+    # chosen on, the same height split (z = 0.11325 m held out; the two validations alone,
+    # no full-probe rows yet) read 0.0206 -> 0.0162 (-21 %, every quantity better). Not in
+    # the recipes yet: a recipe change remakes every committed run.
     "thetares": {"residual_scaling": "temperature"},
     # the energy residual over the network's own eps_s sqrt(theta_s) (energy_scaled).
     # Measured, not kept (ablation_pipe.md, kineticheight, kinetictwo; as thetares):
