@@ -233,10 +233,9 @@ def wall_residuals(fields: Fields, normal: torch.Tensor, scene: Scene, calculus)
     dth_dx, _ = grad(fields.theta_s)
     u_x, u_z, eps, theta = (value(field) for field in fields)
     out = {"momentum_x": u_x / u0}
-    slip = 0.0
+    slip = 0.0  # the Johnson-Jackson coefficient C; zero for no-slip and free-slip walls
     if walls.velocity == "no-slip":
         out["momentum_z"] = u_z / u0
-        u_slip = 0.0
     else:
         mu = closures.shear_viscosity(eps, theta, material)
         if effects.frictional_stress:
@@ -245,11 +244,10 @@ def wall_residuals(fields: Fields, normal: torch.Tensor, scene: Scene, calculus)
         if walls.velocity == "johnson-jackson":
             slip = closures.wall_slip_coefficient(eps, theta, material, walls.specularity)
         out["momentum_z"] = (mu * normal * duz_dx + slip * u_z) / (rho * u0 ** 2)
-        u_slip = u_z
     if effects.conduction:
         flux = closures.conductivity(eps, theta, material) * normal * dth_dx
         if walls.theta == "johnson-jackson":
-            flux = flux - (slip * u_slip * u_slip - closures.wall_dissipation(eps, theta, material))
+            flux = flux - (slip * u_z * u_z - closures.wall_dissipation(eps, theta, material))
         out["energy"] = flux / (rho * u0 ** 3)
     return out
 

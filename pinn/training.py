@@ -577,6 +577,13 @@ def physics_losses(model: GranularPINN, points: torch.Tensor, scene: Scene,
 LOCAL_SCALE_FLOOR = 0.1
 
 
+def relative_weight(size: torch.Tensor) -> torch.Tensor:
+    """w_i = mean_j(sigma_j^2) / sigma_i^2 with sigma_i = size_i + LOCAL_SCALE_FLOOR
+    rms_j(size_j): the weight of :func:`locally_scaled` and :func:`energy_scaled`."""
+    sigma = size + LOCAL_SCALE_FLOOR * size.pow(2).mean().sqrt()
+    return sigma.pow(2).mean() / sigma.pow(2)
+
+
 def locally_scaled(residuals_of, bands: int | None = None):
     """``residuals_of`` with each point's residual reweighted by the size of its own
     equation's terms there (``residual_scaling = "local"``).
@@ -617,9 +624,7 @@ def locally_scaled(residuals_of, bands: int | None = None):
                 size = torch.stack([value.abs() for value in values]).amax(dim=0) / scales[equation]
                 if bands:
                     size = band_rms(size, points[:, 1] / scene.geometry.height, bands)
-                sigma = size + LOCAL_SCALE_FLOOR * size.pow(2).mean().sqrt()
-                weight = sigma.pow(2).mean() / sigma.pow(2)
-            out[equation] = residual * weight.sqrt()
+            out[equation] = residual * relative_weight(size).sqrt()
         return out
 
     return scaled
@@ -667,9 +672,7 @@ def energy_scaled(residuals_of, size: str = "temperature"):
             raise ValueError("energy-scaled residuals have no separate terms")
         residuals = dict(residuals_of(model, points, scene))
         with torch.no_grad():
-            sizes = size_of(model(points))
-            sigma = sizes + LOCAL_SCALE_FLOOR * sizes.pow(2).mean().sqrt()
-            weight = sigma.pow(2).mean() / sigma.pow(2)
+            weight = relative_weight(size_of(model(points)))
         residuals["energy"] = residuals["energy"] * weight.sqrt()
         return residuals
 
