@@ -335,6 +335,10 @@ GROUPS = {
                   "(`kineticres`).",
     "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
                  "rows, where measured, are in `noisefit`).",
+    "noisetheta": "On the paper's 80 x 560 grid (scene `pipe`), heights8 with 5 % relative probe noise: the "
+                  "energy residual over the network's own temperature (`thetares`) over the noisy recipe "
+                  "(`fast+lbfgs64+soap+discrepancy2se`), 24000 iterations, judged by the height split as "
+                  "`thetafull` (seeds 0 and 2), with the probes' own noise taken out as `noisefit`.",
 }
 
 

@@ -151,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--budgets", help="cost (PINN): budgets, e.g. quick,default (default: quick,default,long)")
     study.add_argument("--engines", help="cost (PINN): residual engines, e.g. jets-compiled "
                                          "(default: autograd,jets,jets-compiled)")
+    study.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
+                       help="sparsity: each case's held-out probe validation too (validation.json; a second "
+                            "training per case): points (default) or pairs; height has no interior height to "
+                            "hold out in heights2 or random640")
     study.add_argument("--tabulate-only", action="store_true",
                        help="with --cfd: tabulate the rungs already run; sparsity: the cases already "
                             "scored and up to date, naming the rest; run none")

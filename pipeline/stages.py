@@ -353,22 +353,39 @@ def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume
     return True
 
 
+def validation_key(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
+                   split: str = "points") -> str:
+    """The key ``validation.json`` records: everything its held-out errors rest on."""
+    from pipeline import validation
+    from pipeline.train_stage import budget_for, resolve_budget
+
+    # the budget's settings for these probes (its preset's every value), not only its
+    # name: a recipe changed under the same budget name is another validation
+    return io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
+                              scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
+                              probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
+                              settings=budget_for(resolve_budget(budget), case.probes_path).settings(),
+                              **({"split": split} if split != "points" else {}))
+
+
+def is_validated(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
+                 split: str = "points") -> bool:
+    """True when the case's ``validation.json`` is the one :func:`stage_validate` would
+    write now (for ``pipeline study sparsity --validate``: nothing runs)."""
+    if not (case.validation_path.is_file() and case.reference_path.is_file() and case.probes_path.is_file()):
+        return False
+    return _recorded_key(case.validation_path) == validation_key(case, budget, device, seed, split)
+
+
 def stage_validate(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
                    progress: bool = True, split: str = "points") -> bool:
     """``validation.json``: held-out probe errors of a PINN trained on the other probes
     (:mod:`pipeline.validation`; no reference field enters it)."""
     from pipeline import validation
-    from pipeline.train_stage import budget_for, resolve_budget
 
     _require(case.reference_path, "cfd")
     _require(case.probes_path, "sample")
-    # the budget's settings for these probes (its preset's every value), not only its
-    # name: a recipe changed under the same budget name is another validation
-    key = io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
-                             scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
-                             probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
-                             settings=budget_for(resolve_budget(budget), case.probes_path).settings(),
-                             **({"split": split} if split != "points" else {}))
+    key = validation_key(case, budget, device, seed, split)
     if _recorded_key(case.validation_path) == key:
         say(f"validate  up to date   {case.validation_path}")
         return False

@@ -34,7 +34,7 @@ import numpy as np
 from cfd.errors import BadInput
 from pipeline import io, report, stages
 from pipeline.progress import duration_text, eta_text
-from pipeline.sample import STRATEGIES
+from pipeline.sample import HEIGHTS, STRATEGIES
 from pipeline.score import spread
 
 #: Quantities the study tables show, in order.
@@ -67,7 +67,7 @@ def run_one(args: argparse.Namespace, probes: str, seed: int = 0, noise: float =
     ``progress``: the training's bar or log lines (:func:`_run_tasks` turns it on here)."""
     case = _member(stages.case_from_args(args), probes, seed, noise)
     stages.run_case(case, budget=args.budget, device=args.device, seed=seed, noise=noise,
-                    progress=progress, report=False)
+                    progress=progress, report=False, validate=getattr(args, "validate", None))
     return case.run_dir.name
 
 
@@ -291,7 +291,9 @@ def sparsity(args: argparse.Namespace) -> int:
     rewritten as each case is done, so a study stopped part way (a killed session, a
     crash) keeps the rows of its finished cases, and a rerun, on this machine or a
     clone that keeps only the CSV and each run's ``probes.nc`` and ``run.json``, trains
-    only the rest."""
+    only the rest. ``--validate [points|pairs]`` adds each case's held-out probe
+    validation (``validation.json``): a case is then done only with an up-to-date one,
+    and one without it runs (its training, where up to date, is not repeated)."""
     case = stages.case_from_args(args)
     code = report.code_commit()  # the code this process runs, for every rewrite of the table
     count = int(getattr(args, "seeds", 1))
@@ -303,11 +305,23 @@ def sparsity(args: argparse.Namespace) -> int:
     out = _studies_dir(case)
     stem = f"sparsity_{case.name}"
     tabulate_only = getattr(args, "tabulate_only", False)
+    split = getattr(args, "validate", None)
+    if split == "height":  # before hours of training, not at the first strategy it cannot split
+        unsplit = [probes for probes in STRATEGIES if len(HEIGHTS.get(probes, ())) < 3]
+        raise BadInput(f"--validate height: {', '.join(unsplit)} have no interior probe height to hold out; "
+                       f"a study validates every strategy, so use --validate points or pairs")
     if not tabulate_only:  # once, before any worker reads it
         stages.stage_reference(case, resume=True, progress=False)
     scored = [item for item in cases
               if stages.is_scored(_member(case, *item), args.budget, args.device, item[1])]
     recorded = recorded_runs(case, args, [item for item in cases if item not in scored], out / f"{stem}.csv")
+    if split and not tabulate_only:
+        # a case is ready only with its held-out validation too; one without it runs
+        # (its training, when up to date, is skipped there)
+        unvalidated = {item for item in cases if not stages.is_validated(
+            _member(case, *item), args.budget, args.device, item[1], split)}
+        scored = [item for item in scored if item not in unvalidated]
+        recorded = {item: row for item, row in recorded.items() if item not in unvalidated}
     if tabulate_only:
         if not scored and not recorded:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "

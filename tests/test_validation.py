@@ -265,3 +265,31 @@ def test_the_report_names_where_the_held_out_error_was_lowest():
     (line, blank) = held_out_curve_lines(curve)
     assert "0.2 at the end (step 2000" in line and "lowest 0.1 at step 1000" in line and blank == ""
     assert held_out_curve_lines(None) == [] and held_out_curve_lines({"step": []}) == []
+
+
+def test_a_sparsity_study_validates_every_case_and_then_has_nothing_to_do(tmp_path, monkeypatch, capsys):
+    """``study sparsity --validate``: each strategy's run gets its held-out validation
+    (the real validation training) beside its scores, without training its full model
+    again; a second call trains nothing; a study with the height split stops before any
+    training, naming the strategies that have no interior height to hold out."""
+    from pinn import training
+
+    fakes = FakeStages().install(monkeypatch)     # the full models; the validations are real
+    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+        "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
+    results = tmp_path / "results"
+    study = ["study", "sparsity", "--scene", "pipe_tiny", "--out", str(results), "--budget", "test", "--quiet"]
+    assert main([*study, "--validate", "height"]) == 2
+    err = capsys.readouterr().err
+    assert "heights2, random640 have no interior probe height" in err and not (results / "pipe_tiny").exists()
+    assert main(study) == 0                       # scored, not validated
+    assert fakes.train_calls == 5 and not list((results / "pipe_tiny").glob("*/validation.json"))
+    capsys.readouterr()
+    assert main([*study, "--validate"]) == 0      # the validations only: no full training again
+    assert fakes.train_calls == 5 and capsys.readouterr().out.count("validate  wrote") == 5
+    for probes in ("heights8", "heights6", "heights4", "heights2", "random640"):
+        result = json.loads((results / "pipe_tiny" / probes / "validation.json").read_text())
+        assert result["probes"] == probes and result["split"]["kind"] == "points"
+        assert all(np.isfinite(v) and v > 0 for v in result["held_out_l2"].values())
+    assert main([*study, "--validate"]) == 0
+    assert fakes.train_calls == 5 and "validate  running" not in capsys.readouterr().out
