@@ -372,13 +372,24 @@ PRESETS.update({f"fast+{method}": variant_preset("fast", (method,)) for method i
 # (z = 0.11325 m) held out: the largest gain of any row on both splits, against lr
 # 3e-2 (-26 % / -31 %) and a 3000-iteration L-BFGS finish (-18 %, height split).
 PRESETS["fast+lbfgs64+soap"] = variant_preset("fast", ("lbfgs64", "soap"))
+# Then with the energy residual over the network's own temperature (``thetares``,
+# energy_scaled): on the 80 x 560 grid (ablation_pipe.md, "thetafull": heights8, 24000
+# iterations, the height split) the held-out geomean read 0.0344 -> 0.0261 (-24 %,
+# z = 0.11325 m held out, seed 0) and 0.115 -> 0.0826 (-28 %, z = 0.42225 m, seed 2),
+# and on pipe_glass, where nothing was chosen ("thetaglass"), 0.0206 -> 0.0162 (-21 %).
+# On pipe_coarse at 9000 iterations it was inside the margin (-13 % / -3 %, "thetaheight").
+PRESETS["fast+lbfgs64+soap+thetares"] = variant_preset("fast", ("lbfgs64", "soap", "thetares"))
 #: The recipe of the ``default`` and ``long`` budgets (see the comments above).
-RECIPE = "fast+lbfgs64+soap"
+RECIPE = "fast+lbfgs64+soap+thetares"
 # Their recipe for probes that state their noise (``pipeline run sample --noise``): the
 # same with the banded discrepancy rule, chosen by noisy held-out probes at 5 % noise
 # (the measurements at ``discrepancy2se`` above: it helped on all seven splits of pipe,
 # pipe_coarse and pipe_glass, and no quantity was resolved worse anywhere). For
-# noise-free probes the rule does nothing, and those runs keep ``RECIPE`` and their keys.
+# noise-free probes the rule does nothing. ``thetares`` is not in it: over this recipe
+# at 5 % noise (ablation_pipe.md, "noisetheta": pipe, 24000 iterations, the height
+# split, the probes' own noise taken out) it read -9 % (z = 0.11325 m held out, seed 0:
+# no clear change, u_x resolved better) and +13 % (z = 0.42225 m, seed 2: mixed, u_x
+# better, u_z and theta_s resolved worse), so noisy probes keep it without.
 PRESETS["fast+lbfgs64+soap+discrepancy2se"] = variant_preset("fast", ("lbfgs64", "soap", "discrepancy2se"))
 NOISY_RECIPE = "fast+lbfgs64+soap+discrepancy2se"
 

@@ -875,15 +875,19 @@ def test_a_budgets_noisy_preset_trains_noisy_probes_only(monkeypatch):
 
 
 def test_the_budgets_train_noisy_probes_with_the_banded_rule_and_keep_their_recipe_otherwise():
+    """Noisy probes get the banded discrepancy rule over the same recipe, less the
+    temperature-scaled energy residual, which their own height split did not bear out."""
     for name in ("default", "long"):
         budget = training.BUDGETS[name]
         exact, noisy = budget.for_probes(0.0).settings(), budget.for_probes(0.05).settings()
         assert exact["budget"]["preset"] == training.RECIPE and "data_discrepancy" not in exact["preset"]
+        assert exact["preset"]["residual_scaling"] == "temperature"
         assert noisy["budget"]["preset"] == training.NOISY_RECIPE
         assert noisy["preset"]["data_discrepancy"] and noisy["preset"]["discrepancy_band"] == 2.0
+        assert "residual_scaling" not in noisy["preset"]
         assert {k: v for k, v in noisy["preset"].items() if not k.startswith("discrepancy_")
                 and k not in ("data_discrepancy", "name")} == {k: v for k, v in exact["preset"].items()
-                                                               if k != "name"}
+                                                               if k not in ("name", "residual_scaling")}
     # a one-method budget and an ablation row train their own preset whatever the noise
     assert training.BUDGETS["default+soap"].for_probes(0.05).preset == "fast+soap"
     from pipeline.ablation import register_budget
