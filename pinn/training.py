@@ -292,9 +292,12 @@ METHOD_VARIANTS = {
     # -14 %, theta_s -51 %, u_z +0 %), z = 0.42225 m 0.115 -> 0.0826 (-28 %; u_x -25 %,
     # u_z -14 %, eps_s -21 %, theta_s -48 %); its extra forward pass costs 2-3 % a step
     # (idle, one thread, 2048 points, compiled). On pipe_glass, a reference it was never
-    # chosen on, the same height split (z = 0.11325 m held out; the two validations alone,
-    # no full-probe rows yet) read 0.0206 -> 0.0162 (-21 %, every quantity better). Not in
-    # the recipes yet: a recipe change remakes every committed run.
+    # chosen on, the same height split (z = 0.11325 m held out; thetaglass) read 0.0206 ->
+    # 0.0162 (-21 %, every quantity better). With 5 % probe noise, over the noisy recipe
+    # (noisetheta, the same split, the probes' noise taken out) it read -9 % (seed 0, no
+    # clear change) and +13 % (seed 2, mixed: u_z and theta_s resolved worse). Chosen for
+    # the noise-free recipe only; the remake of its committed runs is on the branch
+    # recipe-thetares, and the budgets keep the recipe below until it lands.
     "thetares": {"residual_scaling": "temperature"},
     # the energy residual over the network's own eps_s sqrt(theta_s) (energy_scaled).
     # Measured, not kept (ablation_pipe.md, kineticheight, kinetictwo; as thetares):

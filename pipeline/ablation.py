@@ -339,6 +339,9 @@ GROUPS = {
                   "energy residual over the network's own temperature (`thetares`) over the noisy recipe "
                   "(`fast+lbfgs64+soap+discrepancy2se`), 24000 iterations, judged by the height split as "
                   "`thetafull` (seeds 0 and 2), with the probes' own noise taken out as `noisefit`.",
+    "thetaglass": "As `thetafull`, on `pipe_glass` (glass beads and another inlet), where the choice of "
+                  "`thetares` made on `pipe` is checked: `thetares` over the noise-free recipe, heights8, 24000 "
+                  "iterations, the height split, seed 0.",
 }
 
 
