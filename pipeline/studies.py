@@ -317,11 +317,13 @@ def sparsity(args: argparse.Namespace) -> int:
     recorded = recorded_runs(case, args, [item for item in cases if item not in scored], out / f"{stem}.csv")
     if split and not tabulate_only:
         # a case is ready only with its held-out validation too; one without it runs
-        # (its training, when up to date, is skipped there)
-        unvalidated = {item for item in cases if not stages.is_validated(
-            _member(case, *item), args.budget, args.device, item[1], split)}
-        scored = [item for item in scored if item not in unvalidated]
-        recorded = {item: row for item, row in recorded.items() if item not in unvalidated}
+        # (its training, when up to date, is skipped there). Only the cases that would
+        # otherwise be skipped need the check.
+        def validated(item) -> bool:
+            return stages.is_validated(_member(case, *item), args.budget, args.device, item[1], split)
+
+        scored = [item for item in scored if validated(item)]
+        recorded = {item: row for item, row in recorded.items() if validated(item)}
     if tabulate_only:
         if not scored and not recorded:
             raise BadInput(f"--tabulate-only: none of the {len(cases)} cases is scored and up to date "
