@@ -121,6 +121,10 @@ class Preset:
       equal height (:func:`locally_scaled` with ``bands``), or "temperature" and
       "kinetic", the energy residual alone over the network's own theta_s or eps_s
       sqrt(theta_s) at each point (:func:`energy_scaled`).
+    * ``causal_epsilon`` (0: off): each collocation point's residuals reweighted by how
+      much of the step's squared residual lies upstream of it in z, the flow's marching
+      direction (:func:`causally_weighted`), so that the entry is resolved before the
+      development downstream of it counts in full.
     * ``walls``: the scene's wall conditions as residuals at both walls, every row of
       the grid each step (:func:`pinn.residuals.wall_residuals`, order-1 jets whatever
       the budget's engine), each added to the loss of the equation it closes as the mean
@@ -165,6 +169,7 @@ class Preset:
     rad_c: float = 1.0
     residual_scaling: str = "global"
     residual_bands: int = 16
+    causal_epsilon: float = 0.0
     walls: bool = False
     data_discrepancy: bool = False
     discrepancy_every: int = 250
@@ -185,7 +190,7 @@ class Preset:
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
-                     "mirror_form", "residual_bands", "walls")
+                     "mirror_form", "residual_bands", "walls", "causal_epsilon")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -314,6 +319,10 @@ METHOD_VARIANTS = {
     # 0.06-0.23) but stays cold (theta_s 0.004-0.03, reference 0.17-0.31), and the full
     # field moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850.
     "walls": {"walls": True},
+    # the residuals weighted by the share of the residual upstream of them in z
+    # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:
+    # a value set before any run, not chosen.
+    "causal": {"causal_epsilon": 3.0},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
     # held-out probes): pipe, points splits 0 and 1, helps (-16 %; combined z u_x -5.7,
@@ -690,6 +699,50 @@ def energy_scaled(residuals_of, size: str = "temperature"):
         return residuals
 
     return scaled
+
+
+def causal_weight(z: torch.Tensor, squares: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """w_i = exp(-epsilon U_i) / mean_j exp(-epsilon U_j), U_i = sum_{j upstream of i} s_j /
+    sum_j s_j: the share of the summed squared residual ``squares`` that lies at points of
+    smaller ``z`` than i's (ties: in the order of a stable sort). The weight of
+    :func:`causally_weighted`."""
+    order = torch.argsort(z, stable=True)
+    ordered = squares[order]
+    share = torch.empty_like(squares)
+    share[order] = (torch.cumsum(ordered, 0) - ordered) / ordered.sum().clamp(min=torch.finfo(squares.dtype).tiny)
+    weight = torch.exp(-epsilon * share)
+    return weight / weight.mean()
+
+
+def causally_weighted(residuals_of, epsilon: float):
+    """``residuals_of`` with every residual at point i multiplied by sqrt(w_i) of
+    :func:`causal_weight`, s_i the sum over the equations of (r / S)^2 there (S the
+    global scales), no gradient through w (``causal_epsilon``).
+
+    Why: from two probe heights (``heights2``) the committed run satisfies its own loss
+    ten times worse than a field trained on eight heights does (physics 3.0e-4 against
+    2.6e-5 on the pipe grid, data 6.8e-6 against 4.3e-6, both read against the heights2
+    probes): the hot, retarded wall layer is the lower minimum and training does not find
+    it. Its residual sits at the entry (z < 0.01 m: 1.8e-2 against the other's 1.2e-3),
+    where the wall layer's temperature falls from the inlet row's 0.5 to 0.02 m2 s-2 by
+    z = 0.05 m and the layer then speeds up to 1.5 m/s (the reference: hot, slowing to
+    0.07 m/s). A failure to carry the entry's solution downstream (Daw et al. 2023), for
+    which Wang, Sankaran and Perdikaris (2024) weight each time slab by the residual
+    before it; here the marching direction is z. The weights are normalised to mean 1,
+    so the physics keeps its balance with the data; with the residual spread evenly in
+    z the outlet weighs exp(-epsilon) of the inlet."""
+
+    def weighted(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError("causally weighted residuals have no separate terms")
+        residuals = residuals_of(model, points, scene)
+        scales = residual_scales(scene)
+        with torch.no_grad():
+            squares = sum((residuals[equation] / scales[equation]) ** 2 for equation in EQUATIONS)
+            root = causal_weight(points[:, 1], squares, epsilon).sqrt()
+        return {equation: residual * root for equation, residual in residuals.items()}
+
+    return weighted
 
 
 def band_rms(values: torch.Tensor, height_fraction: torch.Tensor, bands: int) -> torch.Tensor:
@@ -1177,6 +1230,8 @@ def train(
         residuals_of = energy_scaled(residuals_of, preset.residual_scaling)
     elif preset.residual_scaling != "global":
         raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
+    if preset.causal_epsilon:
+        residuals_of = causally_weighted(residuals_of, preset.causal_epsilon)
     compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)
     polish_start = total - min(preset.polish_iterations, total)
     polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile, residuals_of)

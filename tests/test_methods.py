@@ -515,7 +515,7 @@ def test_methods_added_later_are_recorded_only_when_set():
     existed; one with a method on records it."""
     fast = dataclasses.replace(training.BUDGETS["default"], preset="fast")
     assert not set(training.RECORDED_WHEN_SET) & set(fast.settings()["preset"])
-    for method in ("soap", "fourier", "rwf", "rad"):
+    for method in ("soap", "fourier", "rwf", "rad", "causal"):
         recorded = training.BUDGETS[f"default+{method}"].settings()["preset"]
         assert all(recorded[key] == value for key, value in training.METHOD_VARIANTS[method].items())
 
@@ -628,6 +628,51 @@ def test_energy_residual_scalings_change_the_training(monkeypatch):
     kinetic, result = run(dataclasses.replace(BASE, name="kinetic", residual_scaling="kinetic"), monkeypatch)
     assert not same_weights(kinetic, scaled) and not same_weights(kinetic, plain)
     assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+
+
+def test_causal_weights_by_hand():
+    """Three points at z = 0.3, 0.1, 0.2 m with squared residuals 1, 2, 1 (sum 4): the
+    shares upstream of them are 3/4, 0 and 2/4; with epsilon 2, exp(-1.5), 1, exp(-1) =
+    0.223130, 1, 0.367879, over their mean 0.530336: 0.420732, 1.885597, 0.693672. The
+    most upstream point weighs most, and the weights average 1."""
+    weight = training.causal_weight(torch.tensor([0.3, 0.1, 0.2]), torch.tensor([1.0, 2.0, 1.0]), 2.0)
+    assert np.allclose(weight.numpy(), [0.420732, 1.885597, 0.693672], rtol=1e-5)
+    assert math.isclose(float(weight.mean()), 1.0, rel_tol=1e-6)
+
+
+def test_causal_weighting_scales_every_equation_by_the_upstream_residual():
+    """Two points, every equation's residual 1 S at z = 0.1 m and 0.5 S at z = 0.3 m:
+    squares 4 and 1, so the upper point has 4/5 of the residual upstream of it; with
+    epsilon 3 the weights are 1 and exp(-2.4) over their mean, 1.833655 and 0.166345, and
+    every equation is multiplied by their square roots: 1.354125 S and 0.5 x 0.407855 =
+    0.203927 S."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+    equations = ("mass", "momentum_x", "momentum_z", "energy")
+
+    def residuals(model, points, scene, *, terms=False):
+        return {eq: torch.tensor([1.0, 0.5]) * scale[eq] for eq in equations}
+
+    points = torch.tensor([[0.0, 0.1], [0.0, 0.3]])
+    weighted = training.causally_weighted(residuals, 3.0)(None, points, scene)
+    for eq in equations:
+        assert np.allclose((weighted[eq] / scale[eq]).numpy(), [1.354125, 0.203927], rtol=1e-5)
+    with pytest.raises(ValueError, match="no separate terms"):
+        training.causally_weighted(residuals, 3.0)(None, points, scene, terms=True)
+
+
+def test_causal_weighting_changes_the_training(monkeypatch):
+    """Through train(): another trajectory than without it, finite losses, also on top of
+    the temperature scaling; the method ``causal`` names it."""
+    causal = dataclasses.replace(BASE, name="causal", causal_epsilon=3.0)
+    plain, _ = run(BASE, monkeypatch)
+    weighted, result = run(causal, monkeypatch)
+    assert not same_weights(plain, weighted)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    both, result = run(dataclasses.replace(causal, name="both", residual_scaling="temperature"), monkeypatch)
+    assert not same_weights(both, weighted)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    assert training.variant_preset("fast", ("causal",)).causal_epsilon == 3.0
 
 
 def test_band_rms_of_each_points_band():
