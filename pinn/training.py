@@ -267,6 +267,16 @@ METHOD_VARIANTS = {
     "soap": {"optimizer": "soap"},
     "fourier": {"fourier_features": 16},
     "rwf": {"weight_factorisation": True},
+    # residual-adaptive collocation draws. Over ``fast`` on pipe_coarse (heights8, the
+    # points split) it hurt (+14 %, ablation_pipe.md). Over the noise-free recipe on the
+    # full grid (ablation_pipe.md, thetarad: heights8, 24000 iterations, the height split,
+    # z = 0.11325 m held out, seed 0) 0.0261 -> 0.0252 (-3 %, no clear change). From
+    # heights2 (pipe, seed 0, 24000 iterations, over the recipe; no split sees between its
+    # rows) its own training loss, read on the pipe grid, fell tenfold (physics 1.3e-3 ->
+    # 1.1e-4, data 9.0e-6 -> 2.3e-6; the entry, z < 0.01 m, 9.8e-2 -> 7.9e-3), but the
+    # wall layer stayed cold (theta_s over z = 0.05-0.5 m, |x| > 0.055 m: 0.003 -> 0.019;
+    # a field trained on eight heights: 0.24). Not in the recipe: one split, inside the
+    # margin; a second split and pipe_glass before a recipe change.
     "rad": {"collocation_sampling": "rad"},
     # measured, not kept: on pipe.nc, heights8, 24000 iterations over fast+lbfgs64+soap,
     # the height split (z = 0.11325 m held out, seed 0) went 0.0271 -> 0.0333 (+23 %;
@@ -321,7 +331,10 @@ METHOD_VARIANTS = {
     "walls": {"walls": True},
     # the residuals weighted by the share of the residual upstream of them in z
     # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:
-    # a value set before any run, not chosen.
+    # a value set before any run, not chosen. Measured, not kept: from heights2 (pipe,
+    # seed 0, 24000 iterations, over the recipe, read as ``rad`` above) the physics fell
+    # (1.3e-3 -> 5.6e-5; the entry 9.8e-2 -> 2.6e-3) and the data misfit rose eightfold
+    # (9.0e-6 -> 6.9e-5); the wall layer stayed cold (theta_s 0.003 -> 0.0035).
     "causal": {"causal_epsilon": 3.0},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy

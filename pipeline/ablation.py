@@ -342,6 +342,8 @@ GROUPS = {
     "thetaglass": "As `thetafull`, on `pipe_glass` (glass beads and another inlet), where the choice of "
                   "`thetares` made on `pipe` is checked: `thetares` over the noise-free recipe, heights8, 24000 "
                   "iterations, the height split, seed 0.",
+    "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
+                "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
 }
 
 
