@@ -272,7 +272,8 @@ METHOD_VARIANTS = {
     # full grid (ablation_pipe.md, thetarad: heights8, 24000 iterations, the height split,
     # z = 0.11325 m held out, seed 0) 0.0261 -> 0.0252 (-3 %, no clear change). From
     # heights2 (pipe, seed 0, 24000 iterations, over the recipe; no split sees between its
-    # rows) its own training loss, read on the pipe grid, fell tenfold (physics 1.3e-3 ->
+    # rows) its own training loss, read on the pipe grid (``python -m
+    # pipeline.loss_reading``), fell tenfold (physics 1.3e-3 ->
     # 1.1e-4, data 9.0e-6 -> 2.3e-6; the entry, z < 0.01 m, 9.8e-2 -> 7.9e-3), but the
     # wall layer stayed cold (theta_s over z = 0.05-0.5 m, |x| > 0.055 m: 0.003 -> 0.019;
     # a field trained on eight heights: 0.24). Not in the recipe: one split, inside the
@@ -735,8 +736,8 @@ def causally_weighted(residuals_of, epsilon: float):
     Why: from two probe heights (``heights2``) the committed run satisfies its own loss
     ten times worse than a field trained on eight heights does (physics 3.0e-4 against
     2.6e-5 on the pipe grid, data 6.8e-6 against 4.3e-6, both read against the heights2
-    probes): the hot, retarded wall layer is the lower minimum and training does not find
-    it. Its residual sits at the entry (z < 0.01 m: 1.8e-2 against the other's 1.2e-3),
+    probes by :mod:`pipeline.loss_reading`): the hot, retarded wall layer is the lower
+    minimum and training does not find it. Its residual sits at the entry (z < 0.01 m: 1.8e-2 against the other's 1.2e-3),
     where the wall layer's temperature falls from the inlet row's 0.5 to 0.02 m2 s-2 by
     z = 0.05 m and the layer then speeds up to 1.5 m/s (the reference: hot, slowing to
     0.07 m/s). A failure to carry the entry's solution downstream (Daw et al. 2023), for
