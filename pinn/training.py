@@ -733,18 +733,20 @@ def causally_weighted(residuals_of, epsilon: float):
     :func:`causal_weight`, s_i the sum over the equations of (r / S)^2 there (S the
     global scales), no gradient through w (``causal_epsilon``).
 
-    Why: from two probe heights (``heights2``) the committed run satisfies its own loss
-    ten times worse than a field trained on eight heights does (physics 3.0e-4 against
-    2.6e-5 on the pipe grid, data 6.8e-6 against 4.3e-6, both read against the heights2
-    probes by :mod:`pipeline.loss_reading`): the hot, retarded wall layer is the lower
-    minimum and training does not find it. Its residual sits at the entry (z < 0.01 m: 1.8e-2 against the other's 1.2e-3),
-    where the wall layer's temperature falls from the inlet row's 0.5 to 0.02 m2 s-2 by
-    z = 0.05 m and the layer then speeds up to 1.5 m/s (the reference: hot, slowing to
-    0.07 m/s). A failure to carry the entry's solution downstream (Daw et al. 2023), for
-    which Wang, Sankaran and Perdikaris (2024) weight each time slab by the residual
-    before it; here the marching direction is z. The weights are normalised to mean 1,
-    so the physics keeps its balance with the data; with the residual spread evenly in
-    z the outlet weighs exp(-epsilon) of the inlet."""
+    Why: from two probe heights (``heights2``, seed 0, the ``fast+lbfgs64+soap`` recipe)
+    the PINN satisfies its own loss ten times worse than a field trained on eight heights
+    does (physics 3.0e-4 against 2.6e-5 on the pipe grid, data 6.8e-6 against 4.3e-6,
+    both read against the heights2 probes by :mod:`pipeline.loss_reading`): the hot,
+    retarded wall layer is the lower minimum and training does not find it. Its residual
+    sits at the entry (z < 0.01 m: 1.8e-2 against the other's 1.2e-3), where the wall
+    layer's temperature falls from the inlet row's 0.5 to 0.03 m2 s-2 by z = 0.05 m and
+    the layer then speeds up to 1.5 m/s (the reference: hot, slowing to 0.07 m/s). A
+    failure to carry the entry's solution downstream (Daw et al. 2023), for which Wang,
+    Sankaran and Perdikaris (2024) weight each time slab by the residual before it; here
+    the marching direction is z. The weights are normalised to mean 1, so the physics
+    keeps its balance with the data; with the residual spread evenly in z the outlet
+    weighs exp(-epsilon) of the inlet. Measured: it lowers that loss's physics but not its
+    data misfit, and the layer stays cold (:data:`METHOD_VARIANTS`, causal)."""
 
     def weighted(model, points, scene, *, terms: bool = False):
         if terms:
