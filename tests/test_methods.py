@@ -7,6 +7,7 @@ import copy
 import dataclasses
 import math
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -941,17 +942,20 @@ def test_the_budgets_train_noisy_probes_with_the_banded_rule_and_keep_their_reci
     assert row.for_probes(0.05).preset == "fast+lbfgs64+soap"
 
 
-@pytest.mark.parametrize("run_dir", ["heights8", "heights8_noise0.05"])
-def test_the_committed_runs_were_trained_with_the_budget_their_probes_get_now(run_dir):
-    """The committed headline runs record the budget and preset that the default budget
-    gives their probes now (noise-free: the recipe, under the key it had before noisy
-    probes had their own; 5 % noise: the banded discrepancy rule)."""
+COMMITTED_RUNS = sorted(path.parent for path in
+                        (Path(__file__).resolve().parents[1] / "results").glob("*/*/reconstruction.nc"))
+
+
+@pytest.mark.parametrize("directory", COMMITTED_RUNS, ids=lambda path: f"{path.parent.name}/{path.name}")
+def test_the_committed_runs_were_trained_with_the_budget_their_probes_get_now(directory):
+    """Every committed run records the budget and preset that the default budget gives
+    its probes now (noise-free: the recipe, under the key it had before noisy probes had
+    their own; noisy: the banded discrepancy rule), so that no result in ``results/`` is
+    left from a recipe the code no longer trains."""
     import json
-    from pathlib import Path
 
     from pipeline import io, train_stage
 
-    directory = Path(__file__).resolve().parents[1] / "results" / "pipe" / run_dir
     recorded = json.loads(io.open_dataset(directory / "reconstruction.nc").attrs["settings_json"])
     now = train_stage.budget_for(training.BUDGETS["default"], directory / "probes.nc").settings()
     assert {"budget": recorded["budget"], "preset": recorded["preset"]} == now
