@@ -97,7 +97,7 @@ def _train(scene, reference: Path, probes: Path, out: Path, budget: str, seed: i
         train_stage.build_model = lambda *args, **kwargs: start
     try:
         return train_stage.run_train(scene, reference, probes, out, budget=budget, resume=True, seed=seed,
-                                     probes="heights2", progress=True)
+                                     probes=train_stage._probe_label(probes, "rows"), progress=True)
     finally:
         train_stage.build_model = build
 
