@@ -641,9 +641,11 @@ def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
                 "(`autograd`: nested reverse-mode autograd; `jets`: forward Taylor jets, eager; "
                 "`jets-compiled`: the jets through torch.compile, what the budgets use). Full-field L2 "
                 "relative error (SPEC section 5) at the end of each run; the CSV has every monitor point. "
-                "Made by `pipeline study cost`.", "",
-                "| budget | engine | iterations | training wall (s) | ms per iteration | L2 u_z | L2 eps_s | L2 theta_s |",
-                "|---|---|---|---|---|---|---|---|"]
+                "Each row names the machine it trained on (its `run.json`): rows from different machines "
+                "do not compare in time. Made by `pipeline study cost`.", "",
+                "| budget | engine | iterations | training wall (s) | ms per iteration | L2 u_z | L2 eps_s | L2 theta_s "
+                "| machine |",
+                "|---|---|---|---|---|---|---|---|---|"]
     plt = figures.plt
     figure, axes = plt.subplots(1, 3, figsize=(14, 4.0), constrained_layout=True)
     colours = {"autograd": "tab:red", "jets": "tab:blue", "jets-compiled": "tab:green"}
@@ -658,8 +660,9 @@ def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
         steps, wall = int(points["step"][last]), float(points["wall_s"][last])
         planned = BUDGETS[budget].iterations
         per = 1e3 * wall / steps if steps else float("nan")
+        machine = stages._read_log(member).get("machine", "n/a")
         markdown.append(f"| `{name}` | `{engine}` | {steps} of {planned} | {wall:.0f} | {per:.1f} | "
-                        + " | ".join(f"{points[q][last]:.2e}" for q in HEADLINE) + " |")
+                        + " | ".join(f"{points[q][last]:.2e}" for q in HEADLINE) + f" | {machine} |")
         keep = points["wall_s"] > 0.0
         for ax, quantity in zip(axes, HEADLINE):
             ax.plot(points["wall_s"][keep], points[quantity][keep], color=colours.get(engine),

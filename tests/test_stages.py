@@ -538,6 +538,10 @@ def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, c
                                                                           rel=1e-3)
     markdown = (studies / "cost_pipe_tiny.md").read_text()
     assert "| `test` | `autograd` | 6 of 6 |" in markdown and "| `test` | `jets` | 6 of 6 |" in markdown
+    machine = json.loads((studies / "cost_runs" / "test@autograd" / "pipe_tiny" / "heights8" / "run.json")
+                         .read_text())["machine"]
+    assert "logical core" in machine
+    assert next(line for line in markdown.splitlines() if "| `autograd` |" in line).endswith(f"| {machine} |")
     assert (studies / "cost_pipe_tiny.png").read_bytes().startswith(b"\x89PNG")
     assert (studies / "cost_runs" / "test@autograd" / "pipe_tiny" / "heights8" / "model.h5").is_file()
     assert not (results / "pipe_tiny" / "heights8" / "model.h5").exists()   # the main run is not trained
