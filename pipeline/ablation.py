@@ -11,7 +11,7 @@ Every row is the ``fast`` preset with the named methods switched on (and the
 (:data:`pinn.training.METHOD_VARIANTS`), trained for the same number of iterations
 (the ``default`` budget's, unless ``--iterations``), the same seed and probe set,
 through the ordinary stages: sample, train, score and the held-out probe validation
-(:mod:`pipeline.validation`, a second model trained on 7/8 of the probes). Each
+(:mod:`pipeline.validation`, a second model trained on most of the probes). Each
 variant has its own results tree under ``--out`` (``<out>/runs/<row>[_seed<N>]/``) sharing the
 scene's reference (``<out>/reference/<scene>.nc``, made first when missing, used as
 it is when present), so a
@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import fractions
 import json
 import os
 import re
@@ -95,12 +96,14 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     stages.stage_score(case)
     stages.stage_validate(case, budget=budget, seed=seed, progress=True, split=split)
     scores = json.loads(case.scores_path.read_text())
-    held = json.loads(case.validation_path.read_text())["held_out_l2"]
+    validated = json.loads(case.validation_path.read_text())
+    held = validated["held_out_l2"]
     physics, data = final_losses(case.model_path)
     row = {"method": label, "iterations": scores["iterations"], "wall_s": scores["wall_s"],
            **{f"l2_{q}": scores["full_field"][q] for q in ("u_z", "eps_s", "theta_s")},
            **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
-           "final_loss_physics": physics, "final_loss_data": data}
+           "final_loss_physics": physics, "final_loss_data": data,
+           "_split": (validated["split"]["fit"], validated["split"]["held_out"])}
     row["heldout_geomean"] = validation.geometric_mean({q: held[q] for q in validation.QUANTITIES})
     if noise:
         row["heldout_above_noise"] = validation.geometric_mean(
@@ -216,6 +219,16 @@ def _commit() -> str:
     return head + (" with uncommitted changes" if changed else "")
 
 
+def split_words(rows: list[dict]) -> str:
+    """How many probes the rows' validation model fitted and how many it was scored on."""
+    splits = {row["_split"] for row in rows if "_split" in row}
+    if len(splits) != 1:
+        return "a model trained on most of the probes, scored on the others"
+    (fit, held_out), = splits
+    held = fractions.Fraction(held_out, fit + held_out)
+    return f"a model trained on {1 - held} of the probes, scored on the other {held}"
+
+
 def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,
                  probes: str, seed: int, label: str = "", noise: float = 0.0) -> tuple[Path, Path]:
     directory.mkdir(parents=True, exist_ok=True)
@@ -243,8 +256,7 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         f"Command: `{command}`",
         "",
         f"**Verdict column decided by `{judged_by(rows)}` only** (geometric mean of the held-out probe L2 "
-        "errors of u_x, u_z, eps_s, theta_s: a model trained on 7/8 of the probes, scored on the other "
-        "1/8; `validation.json`" + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
+        f"errors of u_x, u_z, eps_s, theta_s: {split_words(rows)}; `validation.json`" + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
                                     "pipeline.validation.above_noise; with noisy probes the direction of a "
                                     "verdict also needs some quantity's held-out error to change by more than "
                                     f"{NOISE_Z:g} standard errors of the probe noise, `heldout_noise_z`, "
@@ -342,6 +354,9 @@ GROUPS = {
     "thetaglass": "As `thetafull`, on `pipe_glass` (glass beads and another inlet), where the choice of "
                   "`thetares` made on `pipe` is checked: `thetares` over the noise-free recipe, heights8, 24000 "
                   "iterations, the height split, seed 0.",
+    "thetafour": "As `thetafull`, from 4 probe heights (`heights4`, seed 0), where `thetares` was adopted "
+                 "from the 8-height rows: `thetares` over the noise-free recipe, 24000 iterations, judged by "
+                 "the height split (one interior height of the four never seen by the validation model).",
     "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
 }
@@ -442,7 +457,8 @@ def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path
         "summarised by `python -m pipeline.ablation --summarise`. Each row is the group's first row with "
         "the named methods or values changed, the same iterations and seed. `heldout split N` is the "
         "geometric mean over u_x, u_z, eps_s, theta_s of the held-out probe L2 of a model trained on the "
-        "other 7/8 of the probes; `both` is the geometric mean over the splits that measured the row, and "
+        "other probes (for heights8 7/8 of them; each group's own table says how many); `both` is the "
+        "geometric mean over the splits that measured the row, and "
         "the verdict compares it with the first row's over the same splits, at a "
         f"{100 * VERDICT_MARGIN:.0f} % margin; \"mixed\": one split better and another worse, each beyond "
         "the margin (the change is then not read as either). The full-field L2 (`l2_*`, the full-probe model) is the "

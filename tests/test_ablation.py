@@ -34,6 +34,19 @@ def test_verdict_follows_the_held_out_errors_against_the_full_field(tmp_path):
     assert "decided by `heldout_geomean` only" in md_path.read_text()
 
 
+def test_the_table_says_how_much_of_the_probes_its_validation_held_out(tmp_path):
+    """One height of heights4 held out is a quarter of the probes, not the eighth of heights8."""
+    rows = [{**row("fast", 0.1, 0.1), "_split": (240, 80)}, {**row("fast+a", 0.1, 0.1), "_split": (240, 80)}]
+    ablation.verdicts(rows)
+    _, md_path = ablation.write_tables(rows, tmp_path, "toy", "c", 10, "heights4", 0)
+    assert "a model trained on 3/4 of the probes, scored on the other 1/4;" in md_path.read_text()
+    rows = [{**row("fast", 0.1, 0.1), "_split": (560, 80)}]
+    _, md_path = ablation.write_tables(rows, tmp_path, "toy", "c", 10, "heights8", 0)
+    assert "a model trained on 7/8 of the probes, scored on the other 1/8;" in md_path.read_text()
+    with open(md_path.with_suffix(".csv")) as stream:
+        assert "_split" not in next(csv.reader(stream))
+
+
 def test_a_noisy_ablation_is_judged_with_the_probe_noise_taken_out(tmp_path):
     """At 5 % noise the raw held-out errors of a model 1 % and one 2 % off the truth are
     0.051 and 0.054: inside the margin raw, twofold apart with the noise taken out."""
