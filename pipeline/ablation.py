@@ -256,11 +256,12 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         f"Command: `{command}`",
         "",
         f"**Verdict column decided by `{judged_by(rows)}` only** (geometric mean of the held-out probe L2 "
-        f"errors of u_x, u_z, eps_s, theta_s: {split_words(rows)}; `validation.json`" + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
-                                    "pipeline.validation.above_noise; with noisy probes the direction of a "
-                                    "verdict also needs some quantity's held-out error to change by more than "
-                                    f"{NOISE_Z:g} standard errors of the probe noise, `heldout_noise_z`, "
-                                    "pipeline.validation.paired_change" if noise else "")
+        f"errors of u_x, u_z, eps_s, theta_s: {split_words(rows)}; `validation.json`"
+        + ("; `heldout_above_noise`: the same with the probes' own noise taken out, "
+           "pipeline.validation.above_noise; with noisy probes the direction of a "
+           "verdict also needs some quantity's held-out error to change by more than "
+           f"{NOISE_Z:g} standard errors of the probe noise, `heldout_noise_z`, "
+           "pipeline.validation.paired_change" if noise else "")
         + f"), against the first row, with a margin of {100 * VERDICT_MARGIN:.0f} % "
         "(one seed: the seed-to-seed spread is not measured). The training losses (`final_loss_*`, "
         f"unweighted, mean of the last {FINAL_LOSS_WINDOW} logged steps of the full-probe model) are shown "
@@ -357,6 +358,8 @@ GROUPS = {
     "thetafour": "As `thetafull`, from 4 probe heights (`heights4`, seed 0), where `thetares` was adopted "
                  "from the 8-height rows: `thetares` over the noise-free recipe, 24000 iterations, judged by "
                  "the height split (one interior height of the four never seen by the validation model).",
+    "thetasix": "As `thetafour`, from 6 probe heights (`heights6`, seed 0): where between four heights and "
+                "eight the sign of `thetares`'s change lies.",
     "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
 }
