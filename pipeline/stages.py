@@ -431,7 +431,8 @@ def _train_memo(case: Case, budget: str, device: str, seed: int = 0) -> str:
                                                  "pipeline/io.py"]))
 
 
-def _read_log(case: Case) -> dict:
+def read_log(case: Case) -> dict:
+    """The case's ``run.json`` (what ran, when, how long, where); {} when missing or unreadable."""
     try:
         return json.loads(case.run_log_path.read_text()) if case.run_log_path.is_file() else {}
     except ValueError:
@@ -442,7 +443,7 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
     """True when the stage's own ``check`` says its output is up to date, asked only
     when the remembered key ``memo()`` has changed; a yes is remembered."""
     key = memo()
-    log = _read_log(case)
+    log = read_log(case)
     if log.get("verified", {}).get(stage) == key:
         return True
     if not check():
@@ -467,7 +468,7 @@ def is_scored(case: Case, budget: str = "default", device: str = "cpu", seed: in
     runs, nothing is written). What ``pipeline study sparsity --tabulate-only`` trusts."""
     if not (case.scores_path.is_file() and case.reconstruction_path.is_file() and case.reference_path.is_file()):
         return False
-    if _read_log(case).get("verified", {}).get("train") != _train_memo(case, budget, device, seed):
+    if read_log(case).get("verified", {}).get("train") != _train_memo(case, budget, device, seed):
         return False
     return _recorded_key(case.scores_path) == _score_key(case, seed_siblings(case))
 
@@ -585,7 +586,7 @@ def stage_report(case: Case) -> bool:
                       io.file_sha256(manifest) if manifest.is_file() else None,
                       io.file_sha256(member.validation_path) if member.validation_path.is_file() else None,
                       # what ran and when, not the remembered checks, which change without a run
-                      io.settings_sha256(stages=_read_log(member).get("stages", {}))])
+                      io.settings_sha256(stages=read_log(member).get("stages", {}))])
     key = io.settings_sha256(stage="report", parts=parts, version=report.REPORT_VERSION)
     if _recorded_key(case.report_path) == key:
         say(f"report    up to date   {case.report_path}")
@@ -598,7 +599,7 @@ def stage_report(case: Case) -> bool:
 
 def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None) -> None:
     """Record in ``run.json`` that ``stage`` ran, how long it took and where."""
-    log = _read_log(case)
+    log = read_log(case)
     log.setdefault("stages", {})[stage] = {"wall_s": round(wall_s, 3), "finished": io.now_utc(), **(extra or {})}
     log.update({"scene": case.scene.name, "case": case.name, "probes": case.probes,
                 "machine": machine_description()})

@@ -660,7 +660,7 @@ def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
         steps, wall = int(points["step"][last]), float(points["wall_s"][last])
         planned = BUDGETS[budget].iterations
         per = 1e3 * wall / steps if steps else float("nan")
-        machine = stages._read_log(member).get("machine", "n/a")
+        machine = stages.read_log(member).get("machine", "n/a")
         markdown.append(f"| `{name}` | `{engine}` | {steps} of {planned} | {wall:.0f} | {per:.1f} | "
                         + " | ".join(f"{points[q][last]:.2e}" for q in HEADLINE) + f" | {machine} |")
         keep = points["wall_s"] > 0.0
