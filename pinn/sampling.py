@@ -23,6 +23,9 @@ training state, so a resumed run draws what the straight one did.
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import torch
 
 from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
@@ -101,3 +104,59 @@ class CollocationSampler:
     def load_state_dict(self, state: dict) -> None:
         self.density = state["density"].clone()
         self.updated_at = int(state["updated_at"])
+
+
+def interpolated_rows(points: np.ndarray, values: np.ndarray, grid_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Probe rows interpolated linearly in z: at every height of ``grid_z`` from the lowest
+    probe row to the highest, each value between the two rows around it, at the rows'
+    shared x. ``points`` (P, 2) are (x, z) of probes that lie in two or more rows with the
+    same x positions (a heights layout); ``values`` (P, V). Returns (points, values) of
+    the interpolated rows (a supervised row that is a height of ``grid_z`` carries its
+    probes' values exactly), rows ordered by z and each by x. ValueError names a layout
+    that is not rows."""
+    points, values = np.asarray(points, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    heights = np.unique(points[:, 1])
+    if heights.size < 2:
+        raise ValueError(f"row interpolation needs at least two probe rows; these probes lie at z = "
+                         f"{heights.tolist()}")
+    rows = [np.flatnonzero(points[:, 1] == height) for height in heights]
+    rows = [row[np.argsort(points[row, 0])] for row in rows]
+    x = points[rows[0], 0]
+    if any(row.size != x.size or not np.allclose(points[row, 0], x) for row in rows):
+        raise ValueError(f"row interpolation needs every probe row at the same x positions (a heights "
+                         f"layout, not scattered points): {len(rows)} rows of {sorted({r.size for r in rows})} "
+                         f"probes")
+    grid_z = np.unique(np.asarray(grid_z, dtype=np.float64))
+    targets = grid_z[(grid_z >= heights[0]) & (grid_z <= heights[-1])]
+    upper = np.clip(np.searchsorted(heights, targets, side="right"), 1, heights.size - 1)
+    weight = (targets - heights[upper - 1]) / (heights[upper] - heights[upper - 1])
+    table = np.stack([values[row] for row in rows])  # (rows, x, V)
+    interpolated = (1.0 - weight)[:, None, None] * table[upper - 1] + weight[:, None, None] * table[upper]
+    grid = np.stack([np.tile(x, targets.size), np.repeat(targets, x.size)], axis=1)
+    return grid, interpolated.reshape(-1, values.shape[1])
+
+
+class RowWarmup:
+    """The data warm-up's probes under the preset's ``data_warmup_rows``: each step every
+    probe of ``problem`` and a uniform draw (with replacement) of ``batch`` points of the
+    probe rows interpolated linearly in z (:func:`interpolated_rows`) at the heights of
+    the collocation pool (the grid's rows); ``batch`` None: all of them. The draw uses the
+    training's generator, so a resumed run draws what the straight one did."""
+
+    def __init__(self, problem, batch: int | None):
+        grid, values = interpolated_rows(problem.probe_points.detach().cpu().double().numpy(),
+                                         problem.probe_values.detach().cpu().double().numpy(),
+                                         problem.collocation[:, 1].detach().cpu().double().numpy())
+        like = problem.probe_points
+        self.problem, self.batch = problem, batch
+        self.points = torch.as_tensor(grid, dtype=like.dtype, device=like.device)
+        self.values = torch.as_tensor(values, dtype=like.dtype, device=like.device)
+
+    def draw(self, generator: torch.Generator):
+        """The problem with the step's probes: the real ones, then the drawn row points."""
+        points, values = self.points, self.values
+        if self.batch is not None and self.batch < points.shape[0]:
+            index = torch.randint(points.shape[0], (self.batch,), generator=generator).to(points.device)
+            points, values = points[index], values[index]
+        return dataclasses.replace(self.problem, probe_points=torch.cat([self.problem.probe_points, points]),
+                                   probe_values=torch.cat([self.problem.probe_values, values]))

@@ -44,7 +44,7 @@ from cfd.scene import Scene
 from pinn.network import Fields, GranularPINN
 from pinn.residuals import (EQUATIONS, autograd_residuals, jet_residuals, jet_wall_residuals, residual_scales,
                             wall_points)
-from pinn.sampling import CollocationSampler
+from pinn.sampling import CollocationSampler, RowWarmup
 from pinn.weighting import DiscrepancyControl, GradientNormBalance
 
 PHYSICS_TERMS = tuple(f"loss_{equation}" for equation in EQUATIONS)
@@ -131,6 +131,11 @@ class Preset:
       of its squares. Beyond the paper, whose inverse problem has no boundary
       conditions; a user who knows the walls (no-slip, free-slip, Johnson-Jackson) has
       this much more than the probes.
+    * ``data_warmup_rows``: the data warm-up fits, besides the probes, the probe rows
+      interpolated linearly in z at every grid row between the lowest and the highest
+      (a draw of ``batch_size`` of them each step, :class:`pinn.sampling.RowWarmup`), so
+      that the physics starts from a field that already spans the gaps between the rows;
+      for heights layouts only (a ValueError names any other).
     * ``data_discrepancy``: for probes that state their noise (``probes.nc``'s ``noise``),
       each data term's weight is lowered, every ``discrepancy_every`` physics steps, while
       the term fits the probes closer than that noise would let the true field fit them
@@ -174,6 +179,7 @@ class Preset:
     data_discrepancy: bool = False
     discrepancy_every: int = 250
     discrepancy_band: float = 0.0
+    data_warmup_rows: bool = False
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -190,7 +196,7 @@ class Preset:
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
-                     "mirror_form", "residual_bands", "walls", "causal_epsilon")
+                     "mirror_form", "residual_bands", "walls", "causal_epsilon", "data_warmup_rows")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -337,6 +343,11 @@ METHOD_VARIANTS = {
     # (1.3e-3 -> 5.6e-5; the entry 9.8e-2 -> 2.6e-3) and the data misfit rose eightfold
     # (9.0e-6 -> 6.9e-5); the wall layer stayed cold (theta_s 0.003 -> 0.0035).
     "causal": {"causal_epsilon": 3.0},
+    # the data warm-up also fits the probe rows interpolated linearly in z between them
+    # (the row_starts diagnostic's start, now inside the recipe's own schedule): for
+    # sparse heights layouts, judged by heights4's height split (ablation_pipe.md,
+    # rowsfour).
+    "rowwarmup": {"data_warmup_rows": True},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
     # held-out probes): pipe, points splits 0 and 1, helps (-16 %; combined z u_x -5.7,
@@ -1253,6 +1264,7 @@ def train(
     polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile, residuals_of)
     weighting = make_weighting(preset, model, problem, total)
     sampler = CollocationSampler(preset, model, problem, batch)
+    warmup_rows = RowWarmup(problem, batch) if preset.data_warmup_rows and preset.data_warmup else None
     step, lr_factor, wall_offset = 0, 1.0, 0.0
     history = new_history()
     if state is not None:
@@ -1405,7 +1417,7 @@ def train(
             optimizer.zero_grad(set_to_none=True)
             if step < preset.data_warmup:
                 w_data = 1.0
-                terms = warmup_terms(model, problem)
+                terms = warmup_terms(model, problem if warmup_rows is None else warmup_rows.draw(generator))
             else:
                 points = sampler.draw(step, generator)
                 terms, w_data = weighting.weigh(compute_terms(points), step, total, points=points)

@@ -87,22 +87,31 @@ def final_losses(model_path: Path) -> tuple[float, float]:
 
 
 def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes: str, seed: int,
-            split: str = "points", noise: float = 0.0) -> dict:
+            split: str = "points", noise: float = 0.0, held_out_only: bool = False) -> dict:
+    """One row: the full-probe model (trained, scored) and the validation model; with
+    ``held_out_only`` the validation model alone (its wall time in ``wall_s``, the
+    full-field and final-loss columns None)."""
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
     case = row_case(scene, out, label + stages.variant_name(seed, noise), probes)
     stages.stage_sample(case, seed=seed, noise=noise)
-    stages.stage_train(case, budget=budget, progress=True)
-    stages.stage_score(case)
+    if not held_out_only:
+        stages.stage_train(case, budget=budget, progress=True)
+        stages.stage_score(case)
     stages.stage_validate(case, budget=budget, seed=seed, progress=True, split=split)
-    scores = json.loads(case.scores_path.read_text())
     validated = json.loads(case.validation_path.read_text())
     held = validated["held_out_l2"]
-    physics, data = final_losses(case.model_path)
-    row = {"method": label, "iterations": scores["iterations"], "wall_s": scores["wall_s"],
-           **{f"l2_{q}": scores["full_field"][q] for q in ("u_z", "eps_s", "theta_s")},
-           **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
-           "final_loss_physics": physics, "final_loss_data": data,
+    if held_out_only:
+        full = {"iterations": validated["iterations"], "wall_s": validated["wall_s"],
+                **{f"l2_{q}": None for q in ("u_z", "eps_s", "theta_s")},
+                "final_loss_physics": None, "final_loss_data": None}
+    else:
+        scores = json.loads(case.scores_path.read_text())
+        physics, data = final_losses(case.model_path)
+        full = {"iterations": scores["iterations"], "wall_s": scores["wall_s"],
+                **{f"l2_{q}": scores["full_field"][q] for q in ("u_z", "eps_s", "theta_s")},
+                "final_loss_physics": physics, "final_loss_data": data}
+    row = {"method": label, **full, **{f"heldout_{q}": held[q] for q in ("u_x", "u_z", "eps_s", "theta_s")},
            "_split": (validated["split"]["fit"], validated["split"]["held_out"])}
     row["heldout_geomean"] = validation.geometric_mean({q: held[q] for q in validation.QUANTITIES})
     if noise:
@@ -230,7 +239,8 @@ def split_words(rows: list[dict]) -> str:
 
 
 def write_tables(rows: list[dict], directory: Path, scene: str, command: str, iterations: int,
-                 probes: str, seed: int, label: str = "", noise: float = 0.0) -> tuple[Path, Path]:
+                 probes: str, seed: int, label: str = "", noise: float = 0.0,
+                 held_out_only: bool = False) -> tuple[Path, Path]:
     directory.mkdir(parents=True, exist_ok=True)
     stem = f"ablation_{scene}" + (f"_{label}" if label else "") + (f"_seed{seed}" if seed else "")
     csv_path = directory / f"{stem}.csv"
@@ -267,7 +277,11 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         f"unweighted, mean of the last {FINAL_LOSS_WINDOW} logged steps of the full-probe model) are shown "
         "beside it. The full-field L2 columns (`l2_*`, `scores.json`) are the test-set score against the "
         "reference: reported, never used to judge. `--seed` sets the held-out split and the validation "
-        "model's seed; the full-probe model (scores.json, `final_loss_*`) is the training stage's, seed 0.",
+        "model's seed; the full-probe model (scores.json, `final_loss_*`) is the training stage's, seed 0."
+        + (" `--held-out-only`: no full-probe model was trained (with `--seed` N > 0 it is the seed-0 "
+           "table's), so the `l2_*` and `final_loss_*` columns are n/a and `wall_s` is the validation "
+           "model's."
+           if held_out_only else ""),
         "",
         "| " + " | ".join(columns) + " |",
         "|" + "---|" * len(columns),
@@ -502,6 +516,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
     parser.add_argument("--label", default="",
                         help="a group name for the tables: ablation_<scene>_<label>[_seed<N>]")
+    parser.add_argument("--held-out-only", action="store_true",
+                        help="train only each row's validation model, not its full-probe model (which "
+                             "--seed does not change: the seed-0 table has it); no l2_* or final_loss_* "
+                             "columns")
     parser.add_argument("--summarise", action="store_true",
                         help="only write <table-dir>/ablation_pipe.md from the split tables of --scene "
                              "(several, comma-separated: one part each)")
@@ -540,19 +558,20 @@ def main(argv: list[str] | None = None) -> int:
         + ([f"--noise {args.noise:g}"] if args.noise else [])
         + [f"--iterations {args.iterations}", f"--methods {args.methods}"]
         + ([f"--base {args.base}"] if args.base else []) + ([f"--split {args.split}"] if args.split != "points" else [])
-        + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else []))
+        + [f"--combine {c}" for c in args.combine] + ([f"--label {args.label}"] if args.label else [])
+        + (["--held-out-only"] if args.held_out_only else []))
     rows = []
     for variant in variants:
         started = time.perf_counter()
         rows.append(run_row(scene, args.out, variant, args.iterations, args.probes, args.seed, args.split,
-                            args.noise))
+                            args.noise, args.held_out_only))
         print(f"ablation: {rows[-1]['method']} done in {time.perf_counter() - started:.0f} s: "
               f"held-out geomean {rows[-1]['heldout_geomean']:.3g}", flush=True)
         verdicts(rows)
         write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed, args.label,
-                     args.noise)
+                     args.noise, args.held_out_only)
     for path in write_tables(rows, args.table_dir, scene.name, command, args.iterations, args.probes, args.seed,
-                             args.label, args.noise):
+                             args.label, args.noise, args.held_out_only):
         print(f"ablation: wrote {path}")
     return 0
 

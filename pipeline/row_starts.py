@@ -35,7 +35,7 @@ import xarray as xr
 
 from cfd.errors import BadInput
 from cfd.scene import load_scene
-from pinn import training
+from pinn import sampling, training
 from pipeline import io, train_stage
 
 #: The probe variables a pseudo-probe file carries.
@@ -55,23 +55,16 @@ def _pseudo_probes(values: dict[str, np.ndarray], x: np.ndarray, z: np.ndarray, 
 
 def interpolated_rows(probes: xr.Dataset, grid_z: np.ndarray) -> xr.Dataset:
     """The probe rows interpolated linearly in z, at every height of ``grid_z`` from the
-    lowest row to the highest, each between the two rows around it, at the rows' shared x."""
-    heights = np.unique(probes["z"].values)
-    if heights.size < 2:
-        raise BadInput(f"row starts need at least two probe rows; these probes lie at z = {heights.tolist()}")
-    rows = [probes.isel(probe=np.flatnonzero(probes["z"].values == height)).sortby("x") for height in heights]
-    x = rows[0]["x"].values
-    if any(row.sizes["probe"] != x.size or not np.allclose(row["x"].values, x) for row in rows):
-        raise BadInput("row starts need every probe row at the same x positions (a heights layout, not "
-                       "scattered points)")
-    targets = np.sort(grid_z[(grid_z >= heights[0]) & (grid_z <= heights[-1])])
-    upper = np.clip(np.searchsorted(heights, targets, side="right"), 1, heights.size - 1)
-    weight = (targets - heights[upper - 1]) / (heights[upper] - heights[upper - 1])
-    values = {}
-    for name in NAMES:
-        table = np.stack([row[name].values for row in rows])  # (rows, x)
-        values[name] = ((1.0 - weight)[:, None] * table[upper - 1] + weight[:, None] * table[upper]).ravel()
-    return _pseudo_probes(values, np.tile(x, targets.size), np.repeat(targets, x.size), probes)
+    lowest row to the highest, each between the two rows around it, at the rows' shared x
+    (:func:`pinn.sampling.interpolated_rows`, which the ``rowwarmup`` method fits too)."""
+    points = np.stack([probes["x"].values, probes["z"].values], axis=1)
+    values = np.stack([probes[name].values for name in NAMES], axis=1)
+    try:
+        grid, interpolated = sampling.interpolated_rows(points, values, grid_z)
+    except ValueError as error:
+        raise BadInput(f"row starts: {error}") from None
+    return _pseudo_probes({name: interpolated[:, k] for k, name in enumerate(NAMES)}, grid[:, 0], grid[:, 1],
+                          probes)
 
 
 def every_cell(field: xr.Dataset, like: xr.Dataset) -> xr.Dataset:

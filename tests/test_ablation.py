@@ -189,3 +189,33 @@ def test_a_noisy_ablation_row_samples_noisy_probes_in_its_own_tree(tmp_path, mon
     run_dir, seed, noise = calls["sample"]
     assert (seed, noise) == (1, 0.05)
     assert run_dir.relative_to(tmp_path).parts[:2] == ("runs", "fast+soap_noise0.05_seed1")
+
+
+def test_a_held_out_only_row_trains_no_full_probe_model(tmp_path, monkeypatch):
+    """--held-out-only: the row's validation model alone; the table leaves the full-field
+    and final-loss columns empty instead of filling them from a model that was not made."""
+    import json
+
+    ran = []
+    monkeypatch.setattr(ablation.stages, "stage_sample", lambda case, seed=0, noise=0.0: ran.append("sample"))
+    for stage in ("stage_train", "stage_score"):
+        monkeypatch.setattr(ablation.stages, stage, lambda *a, stage=stage, **k: ran.append(stage))
+
+    def validate(case, budget, seed, progress, split):
+        ran.append("validate")
+        case.validation_path.parent.mkdir(parents=True, exist_ok=True)
+        case.validation_path.write_text(json.dumps({
+            "iterations": 10, "wall_s": 3.5, "split": {"fit": 240, "held_out": 80},
+            "held_out_l2": {"u_x": 0.2, "u_z": 0.1, "eps_s": 0.1, "theta_s": 0.4}}))
+
+    monkeypatch.setattr(ablation.stages, "stage_validate", validate)
+    result = ablation.run_row(load_scene("pipe_tiny"), tmp_path, ("soap",), 10, "heights4", 2, split="height",
+                              held_out_only=True)
+    assert ran == ["sample", "validate"]
+    assert result["wall_s"] == 3.5 and result["l2_u_z"] is None and result["final_loss_physics"] is None
+    assert result["heldout_geomean"] == pytest.approx((0.2 * 0.1 * 0.1 * 0.4) ** 0.25)
+    ablation.verdicts([result])
+    _, md_path = ablation.write_tables([result], tmp_path, "toy", "c", 10, "heights4", 2, held_out_only=True)
+    text = md_path.read_text()
+    assert "`--held-out-only`: no full-probe model was trained" in text
+    assert "| fast+soap | 10 | 3.5 | n/a | n/a | n/a |" in text

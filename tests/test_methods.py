@@ -736,6 +736,77 @@ def test_wall_conditions_change_the_training_and_are_met_closer(monkeypatch):
     assert wall_misfit(walled) < 0.97 * wall_misfit(plain)
 
 
+def rows_problem(heights=(0.1, 0.7), x=np.linspace(-0.05, 0.05, 5), collocation: int = 300) -> TrainingProblem:
+    """Probes in rows at ``heights`` (the same x in each), values linear in z and even in x;
+    collocation at the cell centres of a coarse grid whose rows include the heights."""
+    xx, zz = (grid.ravel() for grid in np.meshgrid(x, heights))
+    core = 1.0 - (xx / 0.06) ** 2
+    values = np.stack([np.zeros_like(xx), (1.0 + zz) * core, 0.1 + 0.2 * zz * core, 1e-3 + 0.05 * (1.0 - core)],
+                      axis=1)
+    rng = np.random.default_rng(0)
+    rows = np.array([0.1, 0.3, 0.5, 0.7, 0.8])
+    points = np.stack([rng.uniform(-0.06, 0.06, collocation), rng.choice(rows, collocation)], axis=1)
+    return TrainingProblem.from_arrays(SCENE, points, np.stack([xx, zz], axis=1), values, dtype=torch.float64)
+
+
+def test_the_row_warmup_draws_the_probes_and_rows_interpolated_between_them_by_hand():
+    """Every step's probes: the real ones first, then points of the rows at the grid's
+    heights between the lowest and the highest probe row (0.1, 0.3, 0.5, 0.7: not 0.8),
+    each value a weighted mean of the two rows (at z = 0.3: 2/3 of the row at 0.1)."""
+    from pinn.sampling import RowWarmup
+
+    problem = rows_problem()
+    warm = RowWarmup(problem, batch=None)
+    assert sorted(set(warm.points[:, 1].tolist())) == [0.1, 0.3, 0.5, 0.7]
+    drawn = warm.draw(torch.Generator().manual_seed(0))
+    assert torch.equal(drawn.probe_points[:10], problem.probe_points)
+    assert drawn.probe_points.shape[0] == 10 + 4 * 5
+    at = drawn.probe_points[10:, 1] == 0.3
+    low, high = problem.probe_values[:5], problem.probe_values[5:]
+    order = torch.argsort(problem.probe_points[:5, 0])
+    torch.testing.assert_close(drawn.probe_values[10:][at], (2 * low[order] + high[order]) / 3,
+                               rtol=1e-12, atol=1e-15)
+    batched = RowWarmup(problem, batch=7).draw(torch.Generator().manual_seed(0))
+    assert batched.probe_points.shape[0] == 10 + 7
+
+
+def test_the_row_warmup_changes_only_the_warmup_and_resumes_exactly(monkeypatch):
+    """``data_warmup_rows``: another trajectory than the recipe's (off: the same weights
+    with the option set and no warm-up to apply it to), fitting the rows between the
+    probes closer at the end of the warm-up, and resumed bit for bit."""
+    problem = rows_problem()
+    rows = dataclasses.replace(BASE, name="rowwarm", learning_rate=1e-2, schedule="constant", data_warmup=400,
+                               data_warmup_rows=True)
+    plain = dataclasses.replace(rows, name="plainwarm", data_warmup_rows=False)
+    plain_model, _ = run(plain, monkeypatch, iterations=400, problem=problem)
+    rows_model, result = run(rows, monkeypatch, iterations=400, problem=problem)
+    assert not same_weights(plain_model, rows_model)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    between = rows_problem(heights=(0.3, 0.5))  # values linear in z: the interpolation is exact
+
+    def misfit(model):
+        with torch.no_grad():
+            return float(((model(between.probe_points).u_z - between.probe_values[:, 1]) ** 2).mean())
+
+    assert misfit(rows_model) < 0.8 * misfit(plain_model)  # measured 0.0127 against 0.0190
+    idle = dataclasses.replace(BASE, name="rowsidle", data_warmup=0, data_warmup_rows=True)
+    assert same_weights(run(dataclasses.replace(idle, data_warmup_rows=False), monkeypatch, problem=problem)[0],
+                        run(idle, monkeypatch, problem=problem)[0])
+    saved = []
+    run(rows, monkeypatch, iterations=400, problem=problem, stop_after=210,
+        checkpoint=lambda state: saved.append(copy.deepcopy(state)))
+    resumed = small_model(rows, problem, seed=9)
+    budget = Budget("test", rows.name, iterations=400, checkpoint_every=10, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    assert same_weights(rows_model, resumed)
+
+
+def test_the_row_warmup_refuses_probes_that_are_not_rows(monkeypatch):
+    preset = dataclasses.replace(BASE, name="rowsscatter", data_warmup_rows=True)
+    with pytest.raises(ValueError, match="same x positions"):
+        run(preset, monkeypatch)
+
+
 def test_the_wall_conditions_join_the_loss_of_the_equation_they_close():
     """Each wall residual adds the mean of its squares to its equation's term; the
     continuity and data terms are untouched."""
