@@ -428,6 +428,21 @@ RECIPE = "fast+lbfgs64+soap+thetares"
 # better, u_z and theta_s resolved worse), so noisy probes keep it without.
 PRESETS["fast+lbfgs64+soap+discrepancy2se"] = variant_preset("fast", ("lbfgs64", "soap", "discrepancy2se"))
 NOISY_RECIPE = "fast+lbfgs64+soap+discrepancy2se"
+# Their recipe for noise-free probes at fewer than SPARSE_HEIGHTS heights: the recipe
+# without ``thetares``, which was chosen from eight heights and does not carry to four.
+# On pipe, heights4, the height split (24000 iterations, one of the four heights held
+# out, a quarter of the probes), ``thetares`` over fast+lbfgs64+soap read 0.388 -> 0.526
+# (+36 %, z = 0.11325 m held out, seed 0: every held-out quantity worse) and 0.184 ->
+# 0.256 (+39 %, z = 0.42225 m, seed 2: u_z 0.045 -> 0.149 and theta_s 0.119 -> 0.358
+# worse, eps_s 0.108 -> 0.072 better) (ablation_pipe.md, "thetafour"); from six heights
+# it helps (heights6, z = 0.11325 m, 0.0349 -> 0.0262, -25 %, "thetasix"), and from
+# eight on both splits (above). Two heights have no interior height to hold out, so
+# they take the rule of the sparser layout measured.
+SPARSE_RECIPE = "fast+lbfgs64+soap"
+#: Probe layouts at fewer distinct heights than this train with a budget's
+#: ``sparse_preset`` (:meth:`Budget.for_probes`): the smallest count at which the
+#: recipe's ``thetares`` was measured to help (six; at four it hurt on both splits).
+SPARSE_HEIGHTS = 6
 
 
 @dataclass(frozen=True)
@@ -438,7 +453,8 @@ class Budget:
     one-off 30-60 s); ``max_wall_s``: a guard that stops the run early (recorded as an
     event) when the machine is slower than the iteration count was sized for;
     ``noisy_preset``: the preset instead of ``preset`` for probes that state their noise
-    (:meth:`for_probes`), None for the same preset on every probe set."""
+    (:meth:`for_probes`), None for the same preset on every probe set; ``sparse_preset``:
+    likewise for noise-free probes at fewer than :data:`SPARSE_HEIGHTS` distinct heights."""
 
     name: str
     preset: str
@@ -450,20 +466,28 @@ class Budget:
     max_wall_s: float | None = None
     residuals: str = "jets"
     noisy_preset: str | None = None
+    sparse_preset: str | None = None
 
-    def for_probes(self, probe_noise: float) -> "Budget":
-        """The budget as it trains probes of relative noise ``probe_noise``: with
-        ``noisy_preset`` as its preset where the probes are noisy and it has one, and
-        with no ``noisy_preset`` left either way (it has been applied)."""
-        preset = self.noisy_preset if probe_noise > 0.0 and self.noisy_preset else self.preset
-        return dataclasses.replace(self, preset=preset, noisy_preset=None)
+    def for_probes(self, probe_noise: float, heights: int | None = None) -> "Budget":
+        """The budget as it trains probes of relative noise ``probe_noise`` whose layout
+        has ``heights`` distinct heights (None: not counted): with ``noisy_preset`` as its
+        preset where the probes are noisy and it has one, else with ``sparse_preset``
+        where they lie at fewer than :data:`SPARSE_HEIGHTS` heights and it has one, and
+        with neither left either way (they have been applied)."""
+        preset = self.preset
+        if probe_noise > 0.0 and self.noisy_preset:
+            preset = self.noisy_preset
+        elif probe_noise == 0.0 and heights is not None and heights < SPARSE_HEIGHTS and self.sparse_preset:
+            preset = self.sparse_preset
+        return dataclasses.replace(self, preset=preset, noisy_preset=None, sparse_preset=None)
 
     def settings(self) -> dict:
         """Everything that determines the result, for provenance and up-to-date checks.
         The preset's fields of :data:`RECORDED_WHEN_SET` appear only when they differ from
         their defaults, so that the runs made before those methods existed keep their keys;
         likewise the budget's ``residuals`` engine when it is the jets, and its
-        ``noisy_preset`` when it has none (a run's budget is :meth:`for_probes` of it)."""
+        ``noisy_preset`` and ``sparse_preset`` when it has none (a run's budget is
+        :meth:`for_probes` of it)."""
         preset = asdict(PRESETS[self.preset])
         defaults = {f.name: f.default for f in dataclasses.fields(Preset)}
         for name in RECORDED_WHEN_SET:
@@ -472,8 +496,9 @@ class Budget:
         budget = asdict(self)
         if budget["residuals"] == "jets":
             del budget["residuals"]
-        if budget["noisy_preset"] is None:
-            del budget["noisy_preset"]
+        for name in ("noisy_preset", "sparse_preset"):
+            if budget[name] is None:
+                del budget[name]
         return {"budget": budget, "preset": preset}
 
 
@@ -494,13 +519,13 @@ BUDGETS = {
     # is about 7 h here at this budget and 14 h at ``long``, which stays the choice for
     # one accurate run (``--budget long``).
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
-                      compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE),
+                      compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE, sparse_preset=SPARSE_RECIPE),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
                     compile=True),
     # Twice the default's steps: one more accurate run (the held-out reading above), and
     # the cost study's point for what more training buys.
     "long": Budget("long", RECIPE, iterations=48000, checkpoint_every=1000, monitor_seconds=60.0,
-                   compile=True, max_wall_s=2400.0, noisy_preset=NOISY_RECIPE),
+                   compile=True, max_wall_s=2400.0, noisy_preset=NOISY_RECIPE, sparse_preset=SPARSE_RECIPE),
 }
 
 #: The ways a budget can evaluate the physics residuals (``pipeline study cost``):
@@ -527,9 +552,10 @@ def engine_budget(name: str, engine: str) -> str:
     BUDGETS.setdefault(variant, dataclasses.replace(base, name=variant, **ENGINES[engine]))
     return variant
 # `pipeline run train --budget default+<method>`: the default budget with one method on
-# (over ``fast``, whatever the probes' noise)
+# (over ``fast``, whatever the probes' noise and layout)
 BUDGETS.update({f"default+{method}": dataclasses.replace(BUDGETS["default"], name=f"default+{method}",
-                                                         preset=f"fast+{method}", noisy_preset=None)
+                                                         preset=f"fast+{method}", noisy_preset=None,
+                                                         sparse_preset=None)
                 for method in METHOD_VARIANTS})
 
 
@@ -608,6 +634,11 @@ class TrainingProblem:
         """lambda_Th = u0^2 / Th' per probe (paper eq. 30), with Th' floored at 1e-12."""
         u0 = self.scene.inlet.u_z
         return u0 ** 2 / self.probe_values[:, 3].clamp(min=TEMPERATURE_WEIGHT_FLOOR)
+
+
+def probe_heights(z) -> int:
+    """The number of distinct heights of probes at heights ``z`` (:meth:`Budget.for_probes`)."""
+    return int(np.unique(np.asarray(torch.as_tensor(z).detach().cpu().double())).size)
 
 
 def physics_losses(model: GranularPINN, points: torch.Tensor, scene: Scene,
@@ -1238,7 +1269,7 @@ def train(
     interruption would; the rest of the schedule is unchanged.
     ``label``: what the run's warnings name (its directory; the budget's name if None).
     """
-    budget = budget.for_probes(problem.probe_noise)
+    budget = budget.for_probes(problem.probe_noise, probe_heights(problem.probe_points[:, 1]))
     preset = PRESETS[budget.preset]
     total = budget.iterations
     optimizer = make_optimizer(model, preset)

@@ -66,7 +66,8 @@ def register_budget(methods: tuple[str, ...], iterations: int) -> str:
     training.PRESETS.setdefault(preset.name, preset)
     name = f"ablation{iterations}-{preset.name}"
     training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
-                                                 iterations=iterations, max_wall_s=None, noisy_preset=None)
+                                                 iterations=iterations, max_wall_s=None, noisy_preset=None,
+                                                 sparse_preset=None)
     return name
 
 

@@ -79,7 +79,8 @@ def _budget(name: str, iterations: int, **changes) -> str:
     preset = dataclasses.replace(training.PRESETS[training.RECIPE], name=f"{training.RECIPE}+{name}", **changes)
     training.PRESETS[preset.name] = preset
     training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
-                                                 iterations=iterations, max_wall_s=None, noisy_preset=None)
+                                                 iterations=iterations, max_wall_s=None, noisy_preset=None,
+                                                 sparse_preset=None)
     return name
 
 

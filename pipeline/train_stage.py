@@ -311,7 +311,7 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
     is for these probes (:meth:`Budget.for_probes`: noisy probes may have their own preset)."""
     has_probes_file = probes_path is not None and Path(probes_path).is_file()
     probes = _probe_label(probes_path, probes)
-    chosen = budget_for(budget, probes_path).settings()
+    chosen = budget_for(budget, probes_path, probes).settings()
     if chosen["preset"].get("mirror"):
         asymmetry, why = mirror_asymmetry(scene, io.read_field(Path(reference_path)))
         if asymmetry > MIRROR_TOLERANCE:
@@ -330,12 +330,26 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
     }
 
 
-def budget_for(budget: Budget, probes_path: Path | None) -> Budget:
+def layout_heights(probes: xr.Dataset) -> int:
+    """How many distinct heights the probes' layout has: the ``layout_heights`` attribute
+    where a subset states its whole layout's (:mod:`pipeline.validation`'s fit probes),
+    else the count of their distinct z."""
+    if "layout_heights" in probes.attrs:
+        return int(probes.attrs["layout_heights"])
+    return int(np.unique(probes[io.Z].values).size)
+
+
+def budget_for(budget: Budget, probes_path: Path | None, strategy: str | None = None) -> Budget:
     """``budget`` as it trains the probes of ``probes_path`` (:meth:`Budget.for_probes` of
-    the noise they state; probes taken off the reference have none)."""
+    the noise they state and of their layout's heights); probes taken off the reference
+    (no file) have no noise, and the heights of ``strategy`` where it is a heights set."""
+    from pipeline import sample
+
     if probes_path is None or not Path(probes_path).is_file():
-        return budget.for_probes(0.0)
-    return budget.for_probes(probe_noise(_read_probes(Path(probes_path)), str(probes_path)))
+        heights = sample.HEIGHTS.get(strategy)
+        return budget.for_probes(0.0, None if heights is None else len(set(heights)))
+    probes = _read_probes(Path(probes_path))
+    return budget.for_probes(probe_noise(probes, str(probes_path)), layout_heights(probes))
 
 
 def settings_hash(settings: dict) -> str:
@@ -538,7 +552,8 @@ def run_train(
         probes_origin = f"{reference_path} ({probes}, taken off the reference)"
     probe_points, probe_values = _probe_arrays(probe_data, probes_origin)
     noise = probe_noise(probe_data, probes_origin)
-    budget = budget.for_probes(noise)
+    has_file = probes_path is not None and Path(probes_path).is_file()
+    budget = budget_for(budget, probes_path if has_file else None, probes)
 
     settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
     digest = settings_hash(settings)

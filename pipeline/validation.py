@@ -224,12 +224,16 @@ def validate(scene: Scene, reference_path: Path, probes_path: Path, run_dir: Pat
     source = f"{io.file_sha256(probes_path)} seed {seed + SPLIT_SEED_OFFSET} fraction {HELD_OUT_FRACTION}"
     if split != "points":
         source += f" split {split}"
+    # the fit probes train with the budget of the whole layout (Budget.for_probes), not
+    # of their own heights: a heights6 run held out at one height is still a heights6 run
+    heights = train_stage.layout_heights(all_probes)
+    source += f" layout heights {heights}"
     if not fit_path.is_file() or io.open_dataset(fit_path).attrs.get("validation_source") != source:
         # written only when the probes or the split change: the training stage keys
         # its cache on this file's bytes
         fit_probes = all_probes.isel({io.PROBE: fit})
         fit_probes.attrs.update({
-            "validation_source": source,
+            "validation_source": source, "layout_heights": heights,
             "validation_split": f"fit: {fit.size} of {count} probes, held out: {held_out.size}",
             "history": f"{all_probes.attrs.get('history', '')}; validation fit split".strip("; ")})
         io.write_atomic(fit_probes, fit_path)

@@ -1013,6 +1013,52 @@ def test_the_budgets_train_noisy_probes_with_the_banded_rule_and_keep_their_reci
     assert row.for_probes(0.05).preset == "fast+lbfgs64+soap"
 
 
+def test_the_budgets_train_sparse_height_layouts_without_the_temperature_scaled_energy_residual():
+    """Noise-free probes at fewer than SPARSE_HEIGHTS heights get the recipe less
+    ``thetares`` (heights4's own held-out height disfavoured it on both splits); six
+    heights or more, and scattered points, keep the recipe; noisy probes keep theirs
+    whatever the layout; a one-method budget and an ablation row train their own preset."""
+    assert training.SPARSE_HEIGHTS == 6
+    for name in ("default", "long"):
+        budget = training.BUDGETS[name]
+        sparse = budget.for_probes(0.0, 4).settings()
+        assert sparse["budget"]["preset"] == training.SPARSE_RECIPE == "fast+lbfgs64+soap"
+        assert "residual_scaling" not in sparse["preset"] and "sparse_preset" not in sparse["budget"]
+        assert {k: v for k, v in sparse["preset"].items() if k != "name"} == {
+            k: v for k, v in budget.for_probes(0.0, 8).settings()["preset"].items()
+            if k not in ("name", "residual_scaling")}
+        assert budget.for_probes(0.0, 2).preset == training.SPARSE_RECIPE
+        for heights in (6, 8, 640, None):
+            assert budget.for_probes(0.0, heights).preset == training.RECIPE
+        assert budget.for_probes(0.05, 2).preset == training.NOISY_RECIPE
+        assert budget.for_probes(0.0, 4).for_probes(0.0, 8).preset == training.SPARSE_RECIPE  # applied once
+    assert training.BUDGETS["default+soap"].for_probes(0.0, 2).preset == "fast+soap"
+    from pipeline.ablation import register_budget
+
+    assert training.BUDGETS[register_budget(("soap",), 100)].for_probes(0.0, 4).preset == "fast+soap"
+
+
+def test_the_training_counts_the_heights_of_the_probes_it_is_given(monkeypatch):
+    """train() applies the rule itself to a budget that has not been applied: probes in
+    two rows train the sparse preset, bit for bit as that preset named directly."""
+    sparse = dataclasses.replace(BASE, name="sparsebase", learning_rate=1e-4)
+    monkeypatch.setitem(PRESETS, BASE.name, BASE)
+    monkeypatch.setitem(PRESETS, sparse.name, sparse)
+    budget = Budget("test", BASE.name, iterations=12, checkpoint_every=10, monitor_seconds=1e9, log_every=1,
+                    sparse_preset=sparse.name)
+    problem = rows_problem()
+    assert training.probe_heights(problem.probe_points[:, 1]) == 2
+
+    def trained(budget):
+        model = small_model(BASE, problem)
+        train(model, problem, budget, seed=2, progress=False)
+        return model
+
+    ruled = trained(budget)
+    assert same_weights(ruled, trained(dataclasses.replace(budget, preset=sparse.name, sparse_preset=None)))
+    assert not same_weights(ruled, trained(dataclasses.replace(budget, sparse_preset=None)))
+
+
 COMMITTED_RUNS = sorted(path.parent for path in
                         (Path(__file__).resolve().parents[1] / "results").glob("*/*/reconstruction.nc"))
 

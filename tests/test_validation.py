@@ -293,3 +293,34 @@ def test_a_sparsity_study_validates_every_case_and_then_has_nothing_to_do(tmp_pa
         assert all(np.isfinite(v) and v > 0 for v in result["held_out_l2"].values())
     assert main([*study, "--validate"]) == 0
     assert fakes.train_calls == 5 and "validate  running" not in capsys.readouterr().out
+
+
+def test_the_fit_probes_of_a_split_train_with_the_budget_of_the_whole_layout(tmp_path, monkeypatch):
+    """heights6 with one height held out fits five heights, but validates a heights6 run:
+    its fit probes state the layout's six heights, and the budget they get is the one the
+    full probe set gets (the recipe, not the sparse layouts' preset)."""
+    from _synthetic_fields import synthetic_reference
+    from pinn import training
+    from pipeline import train_stage
+    from pipeline.sample import sample_probes
+
+    reference = synthetic_reference()
+    io.write_atomic(reference, tmp_path / "reference.nc")
+    io.write_atomic(sample_probes(reference, "heights6", seed=0), tmp_path / "probes.nc")
+    seen = {}
+
+    def run_train(scene, reference_path, fit_path, directory, **kwargs):
+        seen["fit"] = fit_path
+        raise StopIteration
+
+    monkeypatch.setattr(train_stage, "run_train", run_train)
+    with pytest.raises(StopIteration):
+        validation.validate(train_stage.load_scene("pipe_tiny"), tmp_path / "reference.nc", tmp_path / "probes.nc",
+                            tmp_path, budget="default", device="cpu", seed=0, probes="heights6", split="height")
+    fit = io.open_dataset(seen["fit"])
+    assert np.unique(fit["z"].values).size == 5 and train_stage.layout_heights(fit) == 6
+    default = training.BUDGETS["default"]
+    assert train_stage.budget_for(default, seen["fit"]).preset == training.RECIPE
+    assert train_stage.budget_for(default, tmp_path / "probes.nc").preset == training.RECIPE
+    io.write_atomic(sample_probes(reference, "heights4", seed=0), tmp_path / "probes4.nc")
+    assert train_stage.budget_for(default, tmp_path / "probes4.nc").preset == training.SPARSE_RECIPE
