@@ -344,9 +344,13 @@ METHOD_VARIANTS = {
     # (9.0e-6 -> 6.9e-5); the wall layer stayed cold (theta_s 0.003 -> 0.0035).
     "causal": {"causal_epsilon": 3.0},
     # the data warm-up also fits the probe rows interpolated linearly in z between them
-    # (the row_starts diagnostic's start, now inside the recipe's own schedule): for
-    # sparse heights layouts, judged by heights4's height split (ablation_pipe.md,
-    # rowsfour).
+    # (the row_starts diagnostic's start, inside the recipe's own schedule). Measured,
+    # not kept: over the sparse layouts' recipe (fast+lbfgs64+soap) on pipe, heights4,
+    # 24000 iterations, the height split (ablation_pipe.md, rowsfour, --held-out-only):
+    # z = 0.11325 m held out (seed 0) 0.544 -> 0.368 (-32 %), z = 0.42225 m (seed 2)
+    # 0.184 -> 0.478 (+160 %: held-out theta_s 0.119 -> 0.81, eps_s 0.108 -> 0.29), +33 %
+    # over both. Between 0.11325 and 0.82725 m the linear start is far from the
+    # development, and the physics does not undo it.
     "rowwarmup": {"data_warmup_rows": True},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
@@ -432,12 +436,15 @@ NOISY_RECIPE = "fast+lbfgs64+soap+discrepancy2se"
 # without ``thetares``, which was chosen from eight heights and does not carry to four.
 # On pipe, heights4, the height split (24000 iterations, one of the four heights held
 # out, a quarter of the probes), ``thetares`` over fast+lbfgs64+soap read 0.388 -> 0.526
-# (+36 %, z = 0.11325 m held out, seed 0: every held-out quantity worse) and 0.184 ->
-# 0.256 (+39 %, z = 0.42225 m, seed 2: u_z 0.045 -> 0.149 and theta_s 0.119 -> 0.358
-# worse, eps_s 0.108 -> 0.072 better) (ablation_pipe.md, "thetafour"); from six heights
-# it helps (heights6, z = 0.11325 m, 0.0349 -> 0.0262, -25 %, "thetasix"), and from
-# eight on both splits (above). Two heights have no interior height to hold out, so
-# they take the rule of the sparser layout measured.
+# (+36 %, z = 0.11325 m held out, seed 0: every held-out quantity worse), 0.479 -> 0.545
+# (+14 %, the same height, seed 1, another host) and 0.184 -> 0.256 (+39 %, z = 0.42225
+# m, seed 2: u_z 0.045 -> 0.149 and theta_s 0.119 -> 0.358 worse, eps_s 0.108 -> 0.072
+# better) (ablation_pipe.md, "thetafour"): worse in each pair, though one training from
+# four heights is not reproducible to better than ~40 % across hosts (seed 0's first
+# row, 0.388, read 0.544 when trained again on another host). From six heights it helps
+# (heights6, z = 0.11325 m, 0.0349 -> 0.0262, -25 %, "thetasix"), and from eight on
+# both splits (above). Two heights have no interior height to hold out, so they take
+# the rule of the sparser layout measured.
 SPARSE_RECIPE = "fast+lbfgs64+soap"
 #: Probe layouts at fewer distinct heights than this train with a budget's
 #: ``sparse_preset`` (:meth:`Budget.for_probes`): the smallest count at which the
@@ -517,7 +524,11 @@ BUDGETS = {
     # split, beyond the margin on two of three, at twice the training time. The default
     # stays at 24000 on cost: a study of 60 trainings (strategies x seeds x noise levels)
     # is about 7 h here at this budget and 14 h at ``long``, which stays the choice for
-    # one accurate run (``--budget long``).
+    # one accurate run (``--budget long``). Under this recipe (heights8, the height split,
+    # z = 0.11325 m held out, seed 0, one host): 24000 iterations 0.0246, 32000 0.0202
+    # (-18 %; held-out eps_s 0.0251 -> 0.0169, u_z unchanged at 0.0071; ablation_pipe.md,
+    # "lengthshort", "lengthlong"). Not adopted yet: its wall time at two threads is not
+    # measured, and it changes every committed run.
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE, sparse_preset=SPARSE_RECIPE),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,

@@ -370,11 +370,21 @@ GROUPS = {
     "thetaglass": "As `thetafull`, on `pipe_glass` (glass beads and another inlet), where the choice of "
                   "`thetares` made on `pipe` is checked: `thetares` over the noise-free recipe, heights8, 24000 "
                   "iterations, the height split, seed 0.",
-    "thetafour": "As `thetafull`, from 4 probe heights (`heights4`, seed 0), where `thetares` was adopted "
-                 "from the 8-height rows: `thetares` over the noise-free recipe, 24000 iterations, judged by "
-                 "the height split (one interior height of the four never seen by the validation model).",
+    "thetafour": "As `thetafull`, from 4 probe heights (`heights4`, seeds 0, 1 and 2, the last two "
+                 "with `--held-out-only`; seeds 0 and 1 hold out the same height), where `thetares` was adopted from the 8-height rows: `thetares` over "
+                 "the noise-free recipe, 24000 iterations, judged by the height split (one interior height "
+                 "of the four never seen by the validation model). Why layouts of fewer than six heights "
+                 "train without it (`pinn.training.SPARSE_HEIGHTS`).",
     "thetasix": "As `thetafour`, from 6 probe heights (`heights6`, seed 0): where between four heights and "
                 "eight the sign of `thetares`'s change lies.",
+    "lengthshort": "The budget's length under the noise-free recipe (`fast+lbfgs64+soap+thetares`), heights8, "
+                   "the height split (z = 0.11325 m held out), seed 0, `--held-out-only`: the default's 24000 "
+                   "iterations, on the host of `lengthlong`.",
+    "lengthlong": "As `lengthshort`, 32000 iterations.",
+    "rowsfour": "As `thetafour` (seeds 0 and 2, `--held-out-only`), the data warm-up also fitting the probe "
+                "rows interpolated linearly in z (`rowwarmup`) over the sparse layouts' recipe "
+                "(`fast+lbfgs64+soap`): whether a start that spans the gaps between the rows helps "
+                "where the rows are few.",
     "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
 }
