@@ -12,10 +12,10 @@ Every row is the ``fast`` preset with the named methods switched on (and the
 (the ``default`` budget's, unless ``--iterations``), the same seed and probe set,
 through the ordinary stages: sample, train, score and the held-out probe validation
 (:mod:`pipeline.validation`, a second model trained on most of the probes). Each
-variant has its own results tree under ``--out`` (``<out>/runs/<row>[_seed<N>]/``) sharing the
-scene's reference (``<out>/reference/<scene>.nc``, made first when missing, used as
-it is when present), so a
-rerun skips whatever is up to date.
+variant has its own results tree under ``--out``
+(``<out>/runs/<row>[_iterations<N>][_noise<r>][_seed<N>]/``, :func:`row_name`) sharing
+the scene's reference (``<out>/reference/<scene>.nc``, made first when missing, used
+as it is when present), so a rerun skips whatever is up to date.
 
 The verdict: a method "helps" only by what a user would have -- the held-out probe
 errors (their geometric mean over u_x, u_z, eps_s, theta_s) -- never by the full-field
@@ -76,6 +76,16 @@ def row_case(scene, out: Path, label: str, probes: str) -> stages.Case:
     return stages.linked_case(scene, out / "runs" / label, probes, out / "reference" / f"{scene.name}.nc")
 
 
+def row_name(label: str, iterations: int, seed: int, noise: float) -> str:
+    """A row's directory under ``<out>/runs``: its methods, its length where it is not the
+    default budget's (so that ablations of one method at two lengths in one ``--out``
+    never train over each other's rows), its noise and its seed."""
+    from pinn.training import BUDGETS
+
+    length = "" if iterations == BUDGETS["default"].iterations else f"_iterations{iterations}"
+    return label + length + stages.variant_name(seed, noise)
+
+
 def final_losses(model_path: Path) -> tuple[float, float]:
     """Unweighted physics sum and data loss, averaged over the last logged steps."""
     from pinn.training import PHYSICS_TERMS
@@ -94,7 +104,7 @@ def run_row(scene, out: Path, methods: tuple[str, ...], iterations: int, probes:
     full-field and final-loss columns None)."""
     label = "+".join(("fast", *methods))
     budget = register_budget(methods, iterations)
-    case = row_case(scene, out, label + stages.variant_name(seed, noise), probes)
+    case = row_case(scene, out, row_name(label, iterations, seed, noise), probes)
     stages.stage_sample(case, seed=seed, noise=noise)
     if not held_out_only:
         stages.stage_train(case, budget=budget, progress=True)

@@ -188,7 +188,18 @@ def test_a_noisy_ablation_row_samples_noisy_probes_in_its_own_tree(tmp_path, mon
         ablation.run_row(scene, tmp_path, ("soap",), 10, "heights8", 1, noise=0.05)
     run_dir, seed, noise = calls["sample"]
     assert (seed, noise) == (1, 0.05)
-    assert run_dir.relative_to(tmp_path).parts[:2] == ("runs", "fast+soap_noise0.05_seed1")
+    assert run_dir.relative_to(tmp_path).parts[:2] == ("runs", "fast+soap_iterations10_noise0.05_seed1")
+
+
+def test_rows_of_one_method_at_two_lengths_have_their_own_directories():
+    """Two ablations of the same methods at different --iterations in one --out must not
+    retrain each other's row in place; the default length keeps the plain name."""
+    from pinn.training import BUDGETS
+
+    default = BUDGETS["default"].iterations
+    assert ablation.row_name("fast+soap", default, 0, 0.0) == "fast+soap"
+    assert ablation.row_name("fast+soap", 32000, 2, 0.0) == "fast+soap_iterations32000_seed2"
+    assert ablation.row_name("fast+soap", 32000, 0, 0.0) != ablation.row_name("fast+soap", default, 0, 0.0)
 
 
 def test_a_held_out_only_row_trains_no_full_probe_model(tmp_path, monkeypatch):
