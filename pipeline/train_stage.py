@@ -40,7 +40,7 @@ from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
 from pinn.training import (BUDGETS, ENGINES, PRESETS, Budget, TrainingProblem, build_model, engine_budget,
-                            predict, recorded_network_options, train)
+                            predict, probe_heights, recorded_network_options, train)
 from pipeline import io
 from pipeline.score import l2_relative_error
 
@@ -336,7 +336,7 @@ def layout_heights(probes: xr.Dataset) -> int:
     else the count of their distinct z."""
     if "layout_heights" in probes.attrs:
         return int(probes.attrs["layout_heights"])
-    return int(np.unique(probes[io.Z].values).size)
+    return probe_heights(probes[io.Z].values)
 
 
 def budget_for(budget: Budget, probes_path: Path | None, strategy: str | None = None) -> Budget:
@@ -552,8 +552,7 @@ def run_train(
         probes_origin = f"{reference_path} ({probes}, taken off the reference)"
     probe_points, probe_values = _probe_arrays(probe_data, probes_origin)
     noise = probe_noise(probe_data, probes_origin)
-    has_file = probes_path is not None and Path(probes_path).is_file()
-    budget = budget_for(budget, probes_path if has_file else None, probes)
+    budget = budget_for(budget, probes_path, probes)
 
     settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
     digest = settings_hash(settings)
