@@ -64,9 +64,11 @@ Boundaries (SPEC section 2): the inlet (z = 0) fixes eps_s, u and Theta; the wal
 (x = +-W/2) are no-slip (or free-slip, or Johnson-Jackson partial slip) and adiabatic
 (or Johnson-Jackson); the outlet (z = H) is a free
 outflow: every unknown has zero normal gradient there and the convective flux leaves
-with the cell value. FiPy's convection terms see zero coefficients on every exterior
-face; the inflow and the outflow are added here explicitly, so that nothing depends on
-how FiPy treats unconstrained exterior faces (it gives them no flux at all).
+with the cell value, and the open outlet carries no frictional pressure
+(:meth:`KTGFSolver.outlet_pressure`). FiPy's convection terms see zero coefficients on
+every exterior face; the inflow and the outflow are added here explicitly, so that
+nothing depends on how FiPy treats unconstrained exterior faces (it gives them no flux
+at all).
 
 The solver writes no files: it is handed a ``checkpoint`` callable (given the
 :class:`SolverState` every ``scene.solver.checkpoint_seconds`` of wall time) and a
@@ -90,6 +92,15 @@ from cfd.scene import Scene
 
 #: Bumped whenever a change alters the numbers a run produces.
 SOLVER_VERSION = "3"
+#: Likewise for the scenes with frictional stress, whose numbers alone changed when the
+#: open outlet stopped carrying the frictional pressure (:meth:`KTGFSolver.outlet_pressure`),
+#: so that the other scenes' references stay up to date.
+FRICTIONAL_SOLVER_VERSION = "4"
+
+
+def solver_version(scene: Scene) -> str:
+    """The version of the numbers this solver produces for ``scene``."""
+    return FRICTIONAL_SOLVER_VERSION if scene.effects.frictional_stress else SOLVER_VERSION
 
 PRIMARY = ("eps_s", "u_x", "u_z", "theta_s")
 
@@ -360,6 +371,26 @@ class KTGFSolver:
             pressure = pressure + closures.frictional_pressure(eps_s, self.scene.friction, self.scene.material)
         return pressure
 
+    def outlet_pressure(self, p, eps_s, theta_s):
+        """The pressure on the outlet faces of ``p`` (:meth:`pressure` of ``eps_s``,
+        ``theta_s``): the outlet cells' kinetic-collisional pressure. The outlet is
+        open, so the frictional pressure p_f, a stress of enduring contacts, is not
+        carried across it: the solids leave into no packing. Held at its cell value
+        (zero gradient, as the other stresses), p_f would keep a dense column pressed
+        at the outlet, and the walls' Coulomb friction would multiply it towards the
+        inlet (the Janssen effect of a closed silo: exp(2 sin(phi) L / (W/2)), ~1e5 over
+        the stability channel), packing the whole bed. Without frictional stress this
+        is the zero-gradient outlet value."""
+        if not self.scene.effects.frictional_stress:
+            return p[-1]
+        return self.kinetic_collisional_pressure(eps_s[-1], theta_s[-1])
+
+    def pressure_gradient(self, p, p_outlet):
+        """Gauss cell gradient of ``p``, with ``p_outlet`` on the outlet faces."""
+        p_z = fc.z_face_average(p)
+        p_z[-1] = p_outlet
+        return fc.gradient(fc.x_face_average(p), p_z, self.dx, self.dz)
+
     def frictional_viscosity(self, eps_s, dux_dx, dux_dz, duz_dx, duz_dz):
         """Schaeffer's mu_f of the current iterate's strain rate (zero when off)."""
         if not self.scene.effects.frictional_stress:
@@ -405,11 +436,12 @@ class KTGFSolver:
         low = np.maximum(eps_s - delta, 0.0)
         return (self.pressure(high, theta_s) - self.pressure(low, theta_s)) / (high - low)
 
-    def velocity_faces(self, u_x, u_z, p, inverse_diagonal):
+    def velocity_faces(self, u_x, u_z, p, p_outlet, inverse_diagonal):
         """Normal face velocities with Rhie-Chow interpolation on interior faces:
-        u_f = mean(u) - d_f (dp/dn|_f - mean(grad p)), d = V/a_P (m3 s kg-1)."""
+        u_f = mean(u) - d_f (dp/dn|_f - mean(grad p)), d = V/a_P (m3 s kg-1); grad p
+        with ``p_outlet`` on the outlet faces, as the momentum equations see it."""
         scene, dx, dz = self.scene, self.dx, self.dz
-        grad_px, grad_pz = fc.gradient(fc.x_face_average(p), fc.z_face_average(p), dx, dz)
+        grad_px, grad_pz = self.pressure_gradient(p, p_outlet)
         d_x = fc.x_face_average(inverse_diagonal)
         d_z = fc.z_face_average(inverse_diagonal)
         ux_f = fc.x_face_average(u_x, wall_value=0.0)
@@ -465,6 +497,7 @@ class KTGFSolver:
             mu_kinetic = closures.shear_viscosity(eps, theta, material)
             lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
             p = self.pressure(eps, theta)
+            p_outlet = self.outlet_pressure(p, eps, theta)
             # the frictional viscosity and the wall slip from the latest iterate
             slip = self.wall_slip(eps, theta)
             wall_uz = self.wall_velocity(uz, slip, mu if sweep > 1 else mu_kinetic)
@@ -474,7 +507,7 @@ class KTGFSolver:
 
             # ---- momentum, implicit in u, mass-consistent: div(F u) - u div F
             inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
-            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, p_outlet, inverse_diagonal)
             flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
             interior_x, interior_z = fc.interior_x(flux_x), fc.interior_z(flux_z)
             # the outlet face is left out of div F: it then adds nothing to
@@ -484,7 +517,7 @@ class KTGFSolver:
             normal = 4.0 / 3.0 * mu + lam
             mu_xf, mu_zf = fc.x_face_average(mu), fc.z_face_average(mu)
             normal_xf, normal_zf = fc.x_face_average(normal), fc.z_face_average(normal)
-            grad_px, grad_pz = fc.gradient(fc.x_face_average(p), fc.z_face_average(p), dx, dz)
+            grad_px, grad_pz = self.pressure_gradient(p, p_outlet)
             cross = lam - 2.0 / 3.0 * mu
             if slip is not None:
                 # d(u_w)/dz along a partial-slip wall: the wall cell's, scaled as u_w / u_P
@@ -516,7 +549,7 @@ class KTGFSolver:
 
             # ---- mass, implicit in eps, the pressure acting through the correction
             inverse_diagonal = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps)
-            ux_f, uz_f = self.velocity_faces(ux, uz, p, inverse_diagonal)
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, p_outlet, inverse_diagonal)
             slope = self.pressure_slope(eps, theta)
             # Theta follows a compression (3/2 rho eps dTh = (p/eps) deps), so the
             # kinetic pressure a change of eps brings is the adiabatic one, not the
@@ -549,7 +582,8 @@ class KTGFSolver:
             mu_heat = closures.shear_viscosity(eps, theta, material)
             lam = closures.bulk_viscosity(eps, theta, material) if effects.bulk_viscosity else np.zeros_like(eps)
             p_hat = self.kinetic_collisional_pressure(eps, theta) / theta
-            ux_f, uz_f = self.velocity_faces(ux, uz, self.pressure(eps, theta), inverse_diagonal)
+            p = self.pressure(eps, theta)
+            ux_f, uz_f = self.velocity_faces(ux, uz, p, self.outlet_pressure(p, eps, theta), inverse_diagonal)
             flux_x, flux_z = self.mass_fluxes(eps, ux_f, uz_f)
             interior_x, interior_z = fc.interior_x(flux_x), fc.interior_z(flux_z)
             div_interior = fc.divergence(interior_x, interior_z, dx, dz)

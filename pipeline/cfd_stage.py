@@ -45,7 +45,7 @@ def is_up_to_date(scene: Scene, path: Path) -> bool:
     except BadInput:
         return False
     return (attrs.get("scene_sha256") == scene.content_hash
-            and str(attrs.get(SOLVER_VERSION_ATTR)) == solver.SOLVER_VERSION)
+            and str(attrs.get(SOLVER_VERSION_ATTR)) == solver.solver_version(scene))
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -57,7 +57,7 @@ def save_checkpoint(state: solver.SolverState, scene: Scene, path: Path) -> Path
     with io.atomic_output(path) as temporary:
         with h5py.File(temporary, "w") as store:
             store.attrs["scene_sha256"] = scene.content_hash
-            store.attrs[SOLVER_VERSION_ATTR] = solver.SOLVER_VERSION
+            store.attrs[SOLVER_VERSION_ATTR] = solver.solver_version(scene)
             for key in ("t", "dt", "step", "weight", "samples", "outflow_sum"):
                 store.attrs[key] = getattr(state, key)
             for group_name in ("fields", "sums", "squares"):
@@ -78,9 +78,10 @@ def load_checkpoint(scene: Scene, path: Path) -> solver.SolverState:
         if store.attrs["scene_sha256"] != scene.content_hash:
             raise BadInput(f"{path}: checkpoint was made from another version of scene {scene.name!r}; "
                            f"it cannot be continued")
-        if str(store.attrs[SOLVER_VERSION_ATTR]) != solver.SOLVER_VERSION:
+        version = solver.solver_version(scene)
+        if str(store.attrs[SOLVER_VERSION_ATTR]) != version:
             raise BadInput(f"{path}: checkpoint was made by solver version {store.attrs[SOLVER_VERSION_ATTR]}, "
-                           f"this is {solver.SOLVER_VERSION}")
+                           f"this is {version}")
         groups = {name: {key: np.array(store[name][key]) for key in store[name]}
                   for name in ("fields", "sums", "squares")}
         counters = {key: float(value) for key, value in store["counters"].attrs.items()}
@@ -201,7 +202,7 @@ def reference_dataset(scene: Scene, result: solver.SolverResult):
     numbers = diagnostics(scene, result)
     attrs = {
         **io.scene_attributes(scene),
-        SOLVER_VERSION_ATTR: solver.SOLVER_VERSION,
+        SOLVER_VERSION_ATTR: solver.solver_version(scene),
         "solver_backend": "direct five-point assembly + SuperLU (FiPy terms as the reference backend)",
         "fipy_version": fipy.__version__,
         "project_version": io.project_version(),
@@ -232,7 +233,7 @@ def reference_dataset(scene: Scene, result: solver.SolverResult):
         scene.x_centres, scene.z_centres, fields,
         title=f"KTGF granular pipe flow, scene {scene.name}: time average over "
               f"[{window.average_start}, {window.average_end}] s",
-        source=f"granular-pinn {io.project_version()} cfd solver v{solver.SOLVER_VERSION} (FiPy {fipy.__version__})",
+        source=f"granular-pinn {io.project_version()} cfd solver v{solver.solver_version(scene)} (FiPy {fipy.__version__})",
         history=f"pipeline run cfd --scene {scene.name}",
         attrs=attrs,
     )
@@ -273,7 +274,7 @@ def main(args) -> int:
     scene = load_scene(args.scene)
     path = reference_path(scene, args.out)
     if not args.resume and is_up_to_date(scene, path):
-        print(f"{path} is up to date (scene {scene.name}, solver v{solver.SOLVER_VERSION}); nothing to do")
+        print(f"{path} is up to date (scene {scene.name}, solver v{solver.solver_version(scene)}); nothing to do")
         return 0
     run_cfd(scene, args.out, resume=args.resume, progress=True)
     return 0

@@ -145,6 +145,27 @@ def test_friction_changes_nothing_below_its_onset():
         np.testing.assert_array_equal(with_friction[name], plain[name])
 
 
+def test_the_open_outlet_carries_no_frictional_pressure():
+    """A uniform dense bed has no pressure gradient inside; at the open outlet the
+    frictional pressure p_f, a stress of enduring contacts, is not carried across, so
+    the outlet row alone feels it as a push outwards, -p_f / dz; the kinetic-collisional
+    pressure keeps its zero-gradient outlet, and without friction nothing changes."""
+    friction = Friction(eps_min=0.5)
+    dense = channel(friction=friction, effects=dataclasses.replace(BASE.effects, frictional_stress=True))
+    eps = np.full((dense.grid.nz, dense.grid.nx), 0.6)
+    theta = np.full_like(eps, 1e-3)
+    p_f = closures.frictional_pressure(0.6, friction, dense.material)
+    assert p_f > 1e3
+    for scene, push in ((dense, -p_f / dense.dz), (channel(), 0.0)):
+        numerics = solver.KTGFSolver(scene)
+        p = numerics.pressure(eps, theta)
+        grad_x, grad_z = numerics.pressure_gradient(p, numerics.outlet_pressure(p, eps, theta))
+        assert np.all(grad_x == 0.0) and np.all(grad_z[:-1] == 0.0)
+        np.testing.assert_allclose(grad_z[-1], push, rtol=1e-12, atol=0.0)
+    # the references made before this outlet are stale only where friction is on
+    assert solver.solver_version(dense) != solver.solver_version(channel()) == solver.SOLVER_VERSION
+
+
 def test_friction_and_wall_keys_are_validated():
     text = (BASE.source_text.replace('theta = "adiabatic"', 'theta = "adiabatic"\nspecularity = 1.5'))
     with pytest.raises(BadInput, match="walls.specularity"):
