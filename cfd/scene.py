@@ -32,6 +32,8 @@ from cfd.faces import CONVECTION_SCHEMES
 from cfd.linear import REUSE_TOLERANCE
 
 SCENE_PACKAGE = "cfd.scenes"
+#: The solids-fraction correction's coefficient (:class:`SolverSettings`).
+CORRECTIONS = ("simple", "simplec")
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,13 @@ class SolverSettings:
     s; 516 steps against 503) and moves the fields by at most 1e-4 of their RMS
     (u_x; eps_s 2e-5), under the sweep tolerance, with the mass balance at 3.6e-7. No
     scene sets it yet: the committed ``pipe.nc`` and every score rest on 1e-12.
+    ``correction`` the coefficient d = V / a of the solids-fraction correction (and
+    of the velocity shift that follows it), :data:`CORRECTIONS`: "simple" takes the
+    whole momentum diagonal a_P, "simplec" a_P - sum a_nb (Van Doormaal and Raithby
+    1984), which drops the interior viscous part: where Schaeffer's viscosity is
+    large, the SIMPLE d is so small that the correction hardly moves the bed and the
+    sweeps converge only at short steps. Either way Rhie-Chow keeps the SIMPLE d, so
+    the converged step solves the same discrete equations; only the sweeps differ.
     """
 
     dt_initial: float = 1e-3
@@ -138,6 +147,7 @@ class SolverSettings:
     convection: str = "upwind"
     theta_relaxation: float = 1.0
     linear_tolerance: float = REUSE_TOLERANCE
+    correction: str = "simple"
 
 
 @dataclass(frozen=True)
@@ -443,6 +453,8 @@ def _validate(scene: Scene, origin: str) -> None:
         fail("solver.convection", f"must be one of {list(CONVECTION_SCHEMES)}, got {solver.convection!r}")
     if not 0.0 < solver.theta_relaxation <= 1.0:
         fail("solver.theta_relaxation", f"must lie in (0, 1], got {solver.theta_relaxation}")
+    if solver.correction not in CORRECTIONS:
+        fail("solver.correction", f"must be one of {list(CORRECTIONS)}, got {solver.correction!r}")
     if not 0.0 < solver.linear_tolerance < 1.0:
         fail("solver.linear_tolerance", f"must lie in (0, 1), got {solver.linear_tolerance}")
     if not solver.dt_min <= solver.dt_initial <= solver.dt_max:

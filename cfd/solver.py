@@ -36,8 +36,10 @@ correction:
    this adds ``-div(D grad(eps - eps*))``, D = rho eps (V/a_P) dp_s/deps, which
    vanishes at convergence but makes the stiff solids pressure act implicitly on
    eps_s (the MFIX solids-fraction correction); dp_s/deps is the adiabatic slope
-   (Theta compressed with eps), which let the step grow about 20 % further. Face velocities use Rhie-Chow
-   interpolation, so the collocated grid does not decouple;
+   (Theta compressed with eps), which let the step grow about 20 % further; with
+   ``scene.solver.correction = "simplec"`` the correction's V/a_P is SIMPLEC's
+   V/(a_P - sum a_nb), for frictional beds. Face velocities use Rhie-Chow
+   interpolation (always with V/a_P), so the collocated grid does not decouple;
 3. the granular energy, implicit in Theta (transient, convection, conduction; the
    expansion work and the Newton-linearised dissipation minus viscous heating as
    implicit sinks, see :func:`linearise_energy_sources`), so that Theta stays
@@ -474,6 +476,7 @@ class KTGFSolver:
         inlet = scene.inlet
         tolerance, max_sweeps = scene.solver.tolerance, scene.solver.max_sweeps
         relax_theta = scene.solver.theta_relaxation
+        simplec = scene.solver.correction == "simplec"
         eps_n, theta_n = old["eps_s"], old["theta_s"]
         ux_n, uz_n = old["u_x"], old["u_z"]
         new = {k: v.copy() for k, v in old.items()}
@@ -556,8 +559,13 @@ class KTGFSolver:
             # isothermal (the frictional pressure does not depend on Theta)
             p_now = self.kinetic_collisional_pressure(eps, theta)
             slope = slope + (p_now / theta) * 2.0 * p_now / (3.0 * rho * np.maximum(eps, 1e-6) ** 2)
-            d_x = rho * fc.x_face_average(inverse_diagonal) * fc.x_face_average(eps * slope)
-            d_z = rho * fc.z_face_average(inverse_diagonal) * fc.z_face_average(eps * slope)
+            if simplec:
+                correction_inverse = 1.0 / self._momentum_diagonal_estimate(eps_n, mu, dt, ux, uz, eps,
+                                                                            neighbours=False)
+            else:
+                correction_inverse = inverse_diagonal
+            d_x = rho * fc.x_face_average(correction_inverse) * fc.x_face_average(eps * slope)
+            d_z = rho * fc.z_face_average(correction_inverse) * fc.z_face_average(eps * slope)
             d_x[:, 0] = d_x[:, -1] = 0.0
             d_z[0] = d_z[-1] = 0.0
             mass_diagonal = np.full_like(eps, rho / dt)
@@ -573,8 +581,8 @@ class KTGFSolver:
             # the velocity follows the pressure change that the eps correction implies
             shift = slope * (eps_new - eps)
             shift_x, shift_z = fc.gradient(fc.x_face_average(shift), fc.z_face_average(shift), dx, dz)
-            ux = ux - inverse_diagonal * shift_x
-            uz = uz - inverse_diagonal * shift_z
+            ux = ux - correction_inverse * shift_x
+            uz = uz - correction_inverse * shift_z
             eps = eps_new
 
             # ---- granular energy, implicit in Theta; the frictional stress does no
@@ -646,10 +654,12 @@ class KTGFSolver:
             dissipated[:, column] += closures.wall_dissipation(eps[:, column], theta[:, column], material) / self.dx
         return heating, dissipated
 
-    def _momentum_diagonal_estimate(self, eps_n, mu, dt, ux, uz, eps):
+    def _momentum_diagonal_estimate(self, eps_n, mu, dt, ux, uz, eps, neighbours=True):
         """a_P / V of the momentum equations (kg m-3 s-1): transient, convective and
         viscous parts; it sets the strength of Rhie-Chow and of the eps correction,
-        not the converged solution's equations."""
+        not the converged solution's equations. With ``neighbours=False`` the viscous
+        part is SIMPLEC's a_P - sum a_nb: the coupling to the neighbouring cells
+        cancels, and what stays is that to the walls and to the inlet's fixed velocity."""
         rho, dx, dz = self.rho, self.dx, self.dz
         ux_f = fc.x_face_average(ux, wall_value=0.0)
         uz_f = fc.z_face_average(uz, inlet_value=self.scene.inlet.u_z)
@@ -658,7 +668,13 @@ class KTGFSolver:
         fz = rho * eps_zf * np.abs(uz_f)
         convective = 0.5 * ((fx[:, 1:] + fx[:, :-1]) / dx + (fz[1:] + fz[:-1]) / dz)
         mu_xf, mu_zf = fc.x_face_average(mu), fc.z_face_average(mu)
-        viscous = (mu_xf[:, 1:] + mu_xf[:, :-1]) / dx ** 2 + (mu_zf[1:] + mu_zf[:-1]) / dz ** 2
+        if neighbours:
+            viscous = (mu_xf[:, 1:] + mu_xf[:, :-1]) / dx ** 2 + (mu_zf[1:] + mu_zf[:-1]) / dz ** 2
+        else:
+            viscous = np.zeros_like(mu)
+            viscous[:, 0] += mu_xf[:, 0] / dx ** 2
+            viscous[:, -1] += mu_xf[:, -1] / dx ** 2
+            viscous[0] += mu_zf[0] / dz ** 2
         viscous[:, 0] += mu[:, 0] / dx ** 2  # the wall face sits half a cell away
         viscous[:, -1] += mu[:, -1] / dx ** 2
         return rho * eps_n / dt + convective + viscous + 1e-12

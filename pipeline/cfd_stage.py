@@ -209,6 +209,7 @@ def reference_dataset(scene: Scene, result: solver.SolverResult):
         "assembled_terms": ", ".join(result.terms),
         "convection_scheme": scene.solver.convection,
         "theta_relaxation": scene.solver.theta_relaxation,
+        "solids_fraction_correction": scene.solver.correction,
         "averaging_window_start_s": window.average_start,
         "averaging_window_end_s": window.average_end,
         "averaging_samples": result.samples,

@@ -54,6 +54,7 @@ BAD = [
     (_edited("conduction = true", "conduction = 1"), "effects.conduction"),
     (_edited('velocity = "no-slip"', 'velocity = "sticky"'), "walls.velocity"),
     (_edited("max_sweeps = 8", "max_sweeps = 8\nlinear_tolerance = 1.5"), "solver.linear_tolerance"),
+    (_edited("max_sweeps = 8", 'max_sweeps = 8\ncorrection = "piso"'), "solver.correction"),
     (_edited("[inlet]", "[inlet]\n"), None),
     ("[grid\nnx=1", "not valid TOML"),
 ]

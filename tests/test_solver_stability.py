@@ -11,19 +11,6 @@ from cfd.scene import OUTCOMES, builtin_scene_names, load_scene
 from pipeline import cfd_stage, io
 
 STABILITY = [name for name in builtin_scene_names() if name.startswith("stability_")]
-#: Cases that finish in minutes, not seconds, run only with ``-m slow`` (steps and wall
-#: time of ``pipeline run cfd --scene NAME`` on the project's 2-core host, the two side
-#: by side): in a dense bed (frictional sound speed ~260 m/s, dx/c ~ 2.3e-5 s) steps
-#: above about 2e-4 s are rejected, Theta_s's sweeps not converging within 8 (each of
-#: dense_inlet's 33 rejections to t = 0.88 s).
-SLOW = {
-    "stability_dense_inlet": "9011 steps, 592 s",
-    "stability_near_packing": "13259 steps, 755 s",
-}
-
-
-def _marks(name):
-    return [pytest.mark.slow] if name in SLOW else []
 
 
 def test_the_suite_covers_the_hard_cases():
@@ -64,7 +51,7 @@ def _meets_its_outcome(name, tmp_path):
     return dataset
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=_marks(n)) for n in STABILITY
+@pytest.mark.parametrize("name", [n for n in STABILITY
                                   if n not in ("stability_large_first_step", "stability_gravity_against_fast")])
 def test_case_meets_its_stated_outcome(name, tmp_path):
     _meets_its_outcome(name, tmp_path)

@@ -10,6 +10,7 @@ import torch
 
 from cfd import closures, solver
 from cfd.errors import BadInput
+from cfd.linear import REUSE_TOLERANCE
 from cfd.scene import Friction, load_scene, parse_scene
 from pinn.network import Fields
 from pinn.residuals import AutogradCalculus, wall_points, wall_residuals
@@ -176,6 +177,49 @@ def test_friction_and_wall_keys_are_validated():
                            ('[expect]\noutcome = "explodes"\n', "expect.outcome")):
         with pytest.raises(BadInput, match=problem):
             parse_scene(BASE.source_text + "\n" + table, origin="bad.toml")
+
+
+@pytest.fixture(scope="module")
+def dense_bed():
+    """stability_dense_inlet on 10 x 70 cells at t = 0.4 s: a frictional bed (eps up
+    to 0.60, above eps_min = 0.5) fed at 0.5 from the inlet; run with the SIMPLE
+    correction, 8 sweeps and exact linear solves."""
+    dense = load_scene("stability_dense_inlet")
+    scene = dataclasses.replace(
+        dense, grid=dataclasses.replace(dense.grid, nx=10, nz=70),
+        time=dataclasses.replace(dense.time, end=0.4, average_start=0.3, average_end=0.4),
+        solver=dataclasses.replace(dense.solver, correction="simple", max_sweeps=8,
+                                   linear_tolerance=REUSE_TOLERANCE))
+    fields = solver.run(scene).state.fields
+    assert fields["eps_s"].max() > 0.59
+    return scene, fields
+
+
+def _step(scene, fields, dt, correction):
+    """One step to a sweep tolerance of 1e-9: (fields, sweeps), or the StepTrip."""
+    tight = dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, correction=correction,
+                                                                  tolerance=1e-9, max_sweeps=200))
+    try:
+        new, sweeps, _ = solver.KTGFSolver(tight).advance(fields, dt, solver.initial_state(tight).counters)
+    except solver.StepTrip as trip:
+        return trip
+    return new, sweeps
+
+
+def test_simplec_changes_the_sweeps_not_the_step(dense_bed):
+    """SIMPLEC's correction coefficient leaves Rhie-Chow and every equation as they
+    were: a step converged tightly lands on the same fields as SIMPLE's (measured 4e-9
+    of u_x's RMS, 1e-10 of the others at dt = 5e-4 s). Where Schaeffer's viscosity is
+    large, the SIMPLE correction hardly moves the bed, and at dt = 2e-3 s its sweeps
+    diverge; SIMPLEC's converge (in 147 sweeps)."""
+    scene, fields = dense_bed
+    (simple, _), (simplec, _) = (_step(scene, fields, 5e-4, c) for c in ("simple", "simplec"))
+    for name in solver.PRIMARY:
+        assert _relative(simplec[name], simple[name], name) < 1e-7, name
+    assert isinstance(_step(scene, fields, 2e-3, "simple"), solver.StepTrip)
+    long_step = _step(scene, fields, 2e-3, "simplec")
+    assert not isinstance(long_step, solver.StepTrip), long_step
+    assert np.all(long_step[0]["eps_s"] < scene.material.eps_max)
 
 
 def test_backends_agree_with_slip_walls_and_friction():
