@@ -388,9 +388,9 @@ GROUPS = {
     "thetasix": "As `thetafour`, from 6 probe heights (`heights6`, seed 0): where between four heights and "
                 "eight the sign of `thetares`'s change lies.",
     "lengthshort": "The budget's length under the noise-free recipe (`fast+lbfgs64+soap+thetares`), heights8, "
-                   "the height split (z = 0.11325 m held out), seed 0, `--held-out-only`: the default's 24000 "
-                   "iterations, on the host of `lengthlong`.",
-    "lengthlong": "As `lengthshort`, 32000 iterations.",
+                   "the height split (seed 0 holds out z = 0.11325 m, seed 1 z = 0.08175 m), `--held-out-only`: "
+                   "the default's 24000 iterations, each seed on the host of its `lengthlong` row.",
+    "lengthlong": "As `lengthshort`, 32000 iterations (seed 1 beside seed 1 of `lengthshort`).",
     "rowsfour": "As `thetafour` (seeds 0 and 2, `--held-out-only`), the data warm-up also fitting the probe "
                 "rows interpolated linearly in z (`rowwarmup`) over the sparse layouts' recipe "
                 "(`fast+lbfgs64+soap`): whether a start that spans the gaps between the rows helps "
