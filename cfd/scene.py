@@ -131,8 +131,9 @@ class SolverSettings:
     scene sets it yet: the committed ``pipe.nc`` and every score rest on 1e-12.
     ``correction`` the coefficient d = V / a of the solids-fraction correction (and
     of the velocity shift that follows it), :data:`CORRECTIONS`: "simple" takes the
-    whole momentum diagonal a_P, "simplec" a_P - sum a_nb (Van Doormaal and Raithby
-    1984), which drops the interior viscous part: where Schaeffer's viscosity is
+    whole momentum diagonal a_P, "simplec" subtracts the neighbours' viscous sum a_nb
+    (SIMPLEC, Van Doormaal and Raithby 1984; the transient, convective and wall parts
+    stay), which drops the interior viscous part: where Schaeffer's viscosity is
     large, the SIMPLE d is so small that the correction hardly moves the bed and the
     sweeps converge only at short steps. Either way Rhie-Chow keeps the SIMPLE d, so
     the converged step solves the same discrete equations; only the sweeps differ.
