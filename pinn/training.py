@@ -527,8 +527,13 @@ BUDGETS = {
     # one accurate run (``--budget long``). Under this recipe (heights8, the height split,
     # z = 0.11325 m held out, seed 0, one host): 24000 iterations 0.0246, 32000 0.0202
     # (-18 %; held-out eps_s 0.0251 -> 0.0169, u_z unchanged at 0.0071; ablation_pipe.md,
-    # "lengthshort", "lengthlong"). Not adopted yet: its wall time at two threads is not
-    # measured, and it changes every committed run.
+    # "lengthshort", "lengthlong"); z = 0.08175 m held out, seed 1, the two side by side:
+    # 0.0167 -> 0.0131 (-22 %; u_x 0.0331 -> 0.0195, eps_s 0.0201 -> 0.0151), -20 % over
+    # both splits. Not adopted yet: it changes every committed run (with their validations
+    # and the sparsity study's noisy rows, about 80 trainings), and a step took 28.4 ms at
+    # two threads and 40.4 ms at one on the host that measured seed 1 (`pipeline bench
+    # pinn`, idle), so 32000 steps need about 15 min there before the L-BFGS finish: on a
+    # host 3x slower (132.6 ms at one thread) max_wall_s would cut them short.
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE, sparse_preset=SPARSE_RECIPE),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,

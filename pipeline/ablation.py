@@ -391,6 +391,9 @@ GROUPS = {
                    "the height split (seed 0 holds out z = 0.11325 m, seed 1 z = 0.08175 m), `--held-out-only`: "
                    "the default's 24000 iterations, each seed on the host of its `lengthlong` row.",
     "lengthlong": "As `lengthshort`, 32000 iterations (seed 1 beside seed 1 of `lengthshort`).",
+    "noiseshort": "As `lengthshort` at 5 % relative probe noise, over the noisy recipe "
+                  "(`fast+lbfgs64+soap+discrepancy2se`), seed 0: 24000 iterations.",
+    "noiselong": "As `noiseshort`, 32000 iterations, beside it: whether the longer budget helps noisy probes.",
     "rowsfour": "As `thetafour` (seeds 0 and 2, `--held-out-only`), the data warm-up also fitting the probe "
                 "rows interpolated linearly in z (`rowwarmup`) over the sparse layouts' recipe "
                 "(`fast+lbfgs64+soap`): whether a start that spans the gaps between the rows helps "
