@@ -392,8 +392,13 @@ GROUPS = {
                    "the default's 24000 iterations, each seed on the host of its `lengthlong` row.",
     "lengthlong": "As `lengthshort`, 32000 iterations (seed 1 beside seed 1 of `lengthshort`).",
     "noiseshort": "As `lengthshort` at 5 % relative probe noise, over the noisy recipe "
-                  "(`fast+lbfgs64+soap+discrepancy2se`), seed 0: 24000 iterations.",
-    "noiselong": "As `noiseshort`, 32000 iterations, beside it: whether the longer budget helps noisy probes.",
+                  "(`fast+lbfgs64+soap+discrepancy2se`), seeds 0 and 2 (z = 0.11325 m and 0.42225 m held "
+                  "out): 24000 iterations.",
+    "noiselong": "As `noiseshort`, 32000 iterations, each seed beside its `noiseshort` row: whether the "
+                 "longer budget helps noisy probes too. Shown raw (`heldout_geomean`, not above the noise as "
+                 "`noiseshort`): at split 0 the held-out u_z error lies below the 5 % noise, so that split "
+                 "has no figure above it; read it against the `heldout_geomean` column of `noiseshort`'s "
+                 "split tables.",
     "rowsfour": "As `thetafour` (seeds 0 and 2, `--held-out-only`), the data warm-up also fitting the probe "
                 "rows interpolated linearly in z (`rowwarmup`) over the sparse layouts' recipe "
                 "(`fast+lbfgs64+soap`): whether a start that spans the gaps between the rows helps "
