@@ -179,9 +179,10 @@ def _list_scenes() -> int:
         scene = load_scene(name)
         grid = f"{scene.grid.nx}x{scene.grid.nz}"
         walls = "" if scene.walls.velocity == "no-slip" else f"  walls: {scene.walls.velocity}"
+        correction = "" if scene.solver.correction == "simple" else f"  correction: {scene.solver.correction}"
         expect = f"  expect: {scene.expect.outcome}" if scene.expect.outcome else ""
         print(f"{name:<32} {grid:>8}  convection: {scene.solver.convection:<8}  "
-              f"effects: {', '.join(scene.effects.names()) or 'none'}{walls}{expect}")
+              f"effects: {', '.join(scene.effects.names()) or 'none'}{walls}{correction}{expect}")
     return 0
 
 

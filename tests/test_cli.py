@@ -227,7 +227,9 @@ def test_scenes_lists_every_builtin_with_its_effects(capsys):
     out = capsys.readouterr().out
     assert "pipe_tiny" in out and "20x140" in out and "collisional_stress" in out
     pipe = next(line for line in out.splitlines() if line.split()[0] == "pipe")
-    assert "convection: van_leer" in pipe
+    assert "convection: van_leer" in pipe and "correction" not in pipe
+    dense = next(line for line in out.splitlines() if line.split()[0] == "stability_dense_inlet")
+    assert "correction: simplec" in dense and "frictional_stress" in dense
 
 
 def test_console_script_prints_no_traceback(tmp_path):
