@@ -531,7 +531,9 @@ BUDGETS = {
     # 0.0167 -> 0.0131 (-22 %; u_x 0.0331 -> 0.0195, eps_s 0.0201 -> 0.0151), -20 % over
     # both splits. At 5 % noise over NOISY_RECIPE, raw held-out: 0.0799 -> 0.0694 (-13 %,
     # z = 0.11325 m, seed 0) and 0.197 -> 0.147 (-25 %, z = 0.42225 m, seed 2), every
-    # quantity better ("noiseshort", "noiselong"). Not adopted yet: it changes every committed run (with their validations
+    # quantity better ("noiseshort", "noiselong"); random640, the points split, seed 0:
+    # 0.00739 -> 0.0054 (-27 %, every quantity better; "randomshort", "randomlong").
+    # Not adopted yet: it changes every committed run (with their validations
     # and the sparsity study's noisy rows, about 80 trainings), and a step took 28.4 ms at
     # two threads and 40.4 ms at one on the host that measured seed 1 (`pipeline bench
     # pinn`, idle), so 32000 steps need about 15 min there before the L-BFGS finish: on a

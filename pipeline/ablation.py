@@ -391,6 +391,9 @@ GROUPS = {
                    "the height split (seed 0 holds out z = 0.11325 m, seed 1 z = 0.08175 m), `--held-out-only`: "
                    "the default's 24000 iterations, each seed on the host of its `lengthlong` row.",
     "lengthlong": "As `lengthshort`, 32000 iterations (seed 1 beside seed 1 of `lengthshort`).",
+    "randomshort": "As `lengthshort` from the 640 random probes (`random640`), judged by the points split "
+                   "(a seeded eighth of the probes held out), seed 0: 24000 iterations.",
+    "randomlong": "As `randomshort`, 32000 iterations, beside it.",
     "noiseshort": "As `lengthshort` at 5 % relative probe noise, over the noisy recipe "
                   "(`fast+lbfgs64+soap+discrepancy2se`), seeds 0 and 2 (z = 0.11325 m and 0.42225 m held "
                   "out): 24000 iterations.",
