@@ -532,8 +532,9 @@ BUDGETS = {
     # both splits. At 5 % noise over NOISY_RECIPE, raw held-out: 0.0799 -> 0.0694 (-13 %,
     # z = 0.11325 m, seed 0) and 0.197 -> 0.147 (-25 %, z = 0.42225 m, seed 2), every
     # quantity better ("noiseshort", "noiselong"); random640, the points split, seed 0:
-    # 0.00739 -> 0.0054 (-27 %, every quantity better; "randomshort", "randomlong").
-    # Not adopted yet: it changes every committed run (with their validations
+    # 0.00739 -> 0.0054 (-27 %, every quantity better; "randomshort", "randomlong");
+    # heights4 over SPARSE_RECIPE, the height split, seed 0: 0.388 -> 0.337 (-13 %, u_z
+    # worse; "fourshort", "fourlong"). Not adopted yet: it changes every committed run (with their validations
     # and the sparsity study's noisy rows, about 80 trainings), and a step took 28.4 ms at
     # two threads and 40.4 ms at one on the host that measured seed 1 (`pipeline bench
     # pinn`, idle), so 32000 steps need about 15 min there before the L-BFGS finish: on a

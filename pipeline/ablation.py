@@ -394,6 +394,10 @@ GROUPS = {
     "randomshort": "As `lengthshort` from the 640 random probes (`random640`), judged by the points split "
                    "(a seeded eighth of the probes held out), seed 0: 24000 iterations.",
     "randomlong": "As `randomshort`, 32000 iterations, beside it.",
+    "fourshort": "As `lengthshort` from 4 probe heights (`heights4`), over the sparse layouts' recipe "
+                 "(`fast+lbfgs64+soap`), the height split (z = 0.11325 m, one interior height of the four, held "
+                 "out), seed 0: 24000 iterations.",
+    "fourlong": "As `fourshort`, 32000 iterations, beside it.",
     "noiseshort": "As `lengthshort` at 5 % relative probe noise, over the noisy recipe "
                   "(`fast+lbfgs64+soap+discrepancy2se`), seeds 0 and 2 (z = 0.11325 m and 0.42225 m held "
                   "out): 24000 iterations.",

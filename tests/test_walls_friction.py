@@ -208,8 +208,9 @@ def _step(scene, fields, dt, correction):
 
 def test_simplec_changes_the_sweeps_not_the_step(dense_bed):
     """SIMPLEC's correction coefficient leaves Rhie-Chow and every equation as they
-    were: a step converged tightly lands on the same fields as SIMPLE's (measured 4e-9
-    of u_x's RMS, 1e-10 of the others at dt = 5e-4 s). Where Schaeffer's viscosity is
+    were: a step converged tightly lands on the same fields as SIMPLE's (measured at
+    dt = 5e-4 s: 5e-9 of u_x's RMS, 1e-9 of theta_s's, 2e-10 and below for u_z and
+    eps_s). Where Schaeffer's viscosity is
     large, the SIMPLE correction hardly moves the bed, and at dt = 2e-3 s its sweeps
     diverge; SIMPLEC's converge (in 147 sweeps)."""
     scene, fields = dense_bed
