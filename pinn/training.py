@@ -534,11 +534,12 @@ BUDGETS = {
     # quantity better ("noiseshort", "noiselong"); random640, the points split, seed 0:
     # 0.00739 -> 0.0054 (-27 %, every quantity better; "randomshort", "randomlong");
     # heights4 over SPARSE_RECIPE, the height split, seed 0: 0.388 -> 0.337 (-13 %, u_z
-    # worse; "fourshort", "fourlong"). Not adopted yet: it changes every committed run (with their validations
-    # and the sparsity study's noisy rows, about 80 trainings), and a step took 28.4 ms at
-    # two threads and 40.4 ms at one on the host that measured seed 1 (`pipeline bench
-    # pinn`, idle), so 32000 steps need about 15 min there before the L-BFGS finish: on a
-    # host 3x slower (132.6 ms at one thread) max_wall_s would cut them short.
+    # worse; "fourshort", "fourlong"). Not adopted yet: it changes every committed run
+    # (with their validations and the sparsity study's noisy rows, about 80 trainings),
+    # and a step took 28.4 ms at two threads and 40.4 ms at one on the host that measured
+    # seed 1 (`pipeline bench pinn`, idle), so 32000 steps need about 15 min there before
+    # the L-BFGS finish: on a host 3x slower (132.6 ms at one thread) max_wall_s would
+    # cut them short.
     "default": Budget("default", RECIPE, iterations=24000, checkpoint_every=1000, monitor_seconds=30.0,
                       compile=True, max_wall_s=1020.0, noisy_preset=NOISY_RECIPE, sparse_preset=SPARSE_RECIPE),
     "paper": Budget("paper", "paper", iterations=100000, checkpoint_every=1000, monitor_seconds=120.0,
