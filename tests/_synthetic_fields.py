@@ -93,7 +93,7 @@ class FakeStages:
         self.checks = 0  # calls of the stages' own up-to-date checks
         self.interrupt_training = False
         self.interrupt_after = None  # or interrupt the training after this many calls
-        self.steps = 10  # the steps each training records (the default budget's 24000 for a full one)
+        self.steps = 10  # the steps each training records (the default budget's iterations for a full one)
 
     def run_cfd(self, scene, results, resume, progress):
         from pathlib import Path

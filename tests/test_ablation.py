@@ -198,8 +198,9 @@ def test_rows_of_one_method_at_two_lengths_have_their_own_directories():
 
     default = BUDGETS["default"].iterations
     assert ablation.row_name("fast+soap", default, 0, 0.0) == "fast+soap"
-    assert ablation.row_name("fast+soap", 32000, 2, 0.0) == "fast+soap_iterations32000_seed2"
-    assert ablation.row_name("fast+soap", 32000, 0, 0.0) != ablation.row_name("fast+soap", default, 0, 0.0)
+    other = default + 8000
+    assert ablation.row_name("fast+soap", other, 2, 0.0) == f"fast+soap_iterations{other}_seed2"
+    assert ablation.row_name("fast+soap", other, 0, 0.0) != ablation.row_name("fast+soap", default, 0, 0.0)
 
 
 def test_a_held_out_only_row_trains_no_full_probe_model(tmp_path, monkeypatch):

@@ -15,6 +15,7 @@ import pytest
 
 from _synthetic_fields import FakeStages, keep_only_what_git_keeps_of_noisy_runs, mfix_style, synthetic_reference
 from cfd.scene import load_scene
+from pinn.training import BUDGETS
 from pipeline import figures, io, stages
 from pipeline.cli import main
 from pipeline.report import code_commit, code_state
@@ -362,7 +363,8 @@ def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noi
 
     def run(level):
         values = {name: level for name in SHOWN}
-        return 640, {"full field": values, "analysis heights (mean)": values}, (24000, 600.0), None
+        steps = (BUDGETS["default"].iterations, 600.0)
+        return 640, {"full field": values, "analysis heights (mean)": values}, steps, None
 
     runs = {("heights8", seed, 0.0): run(level) for seed, level in enumerate((1e-2, 3e-2, 2e-2))}
     runs[("heights8", 0, 0.05)] = run(4e-2)
@@ -383,37 +385,40 @@ def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path
 
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights2").with_variant(1, 0.01)
     case.run_dir.mkdir(parents=True)
-    case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": 1020.4}))
+    steps, guard = BUDGETS["default"].iterations, BUDGETS["default"].max_wall_s
+    case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": guard + 0.4}))
     text = trained_steps(case, "default")
-    assert text.startswith(" (11779 steps, 1020 s of training) SHORT: the budget's 1020 s guard stopped it at "
-                           "11779 of 24000 steps") and str(case.run_dir) in text
-    case.scores_path.write_text(json.dumps({"iterations": 24000, "wall_s": 612.0}))
-    assert trained_steps(case, "default") == " (24000 steps, 612 s of training)"
+    assert text.startswith(f" (11779 steps, {guard + 0.4:.0f} s of training) SHORT: the budget's {guard:g} s guard "
+                           f"stopped it at 11779 of {steps} steps") and str(case.run_dir) in text
+    case.scores_path.write_text(json.dumps({"iterations": steps, "wall_s": 612.0}))
+    assert trained_steps(case, "default") == f" ({steps} steps, 612 s of training)"
     # a machine's own guard is named as such, and the advice says how to lengthen it
     monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "1500")
-    case.scores_path.write_text(json.dumps({"iterations": 20100, "wall_s": 1500.2}))
+    case.scores_path.write_text(json.dumps({"iterations": 11100, "wall_s": 1500.2}))
     text = trained_steps(case, "default")
-    assert "SHORT: $GRANULAR_PINN_WALL_GUARD_S's 1500 s guard stopped it at 20100 of 24000 steps" in text
+    assert f"SHORT: $GRANULAR_PINN_WALL_GUARD_S's 1500 s guard stopped it at 11100 of {steps} steps" in text
     assert "or with a longer $GRANULAR_PINN_WALL_GUARD_S" in text
 
 
 def test_a_short_runs_warning_names_the_guard_its_own_record_names(tmp_path, monkeypatch):
-    """A run stopped under the budget's 1020 s, read back on a machine whose own guard is
-    2400 s, is named by the 1020 s its model.h5 recorded, not by today's setting."""
+    """A run stopped under the budget's guard, read back on a machine whose own guard is
+    2400 s, is named by the guard its model.h5 recorded, not by today's setting."""
     from pipeline.studies import recorded_wall_limit, trained_steps
     from pipeline.train_stage import write_checkpoint
 
     monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "2400")
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights4").with_variant(2, 0.01)
     case.run_dir.mkdir(parents=True)
-    case.scores_path.write_text(json.dumps({"iterations": 23917, "wall_s": 1020.1}))
+    steps, guard = BUDGETS["default"].iterations, BUDGETS["default"].max_wall_s
+    case.scores_path.write_text(json.dumps({"iterations": 23917, "wall_s": guard + 0.1}))
     assert recorded_wall_limit(case) is None  # no model.h5: today's guard, which did not fire
-    assert "SHORT: it stopped at 23917 of 24000 steps" in trained_steps(case, "default")
+    assert f"SHORT: it stopped at 23917 of {steps} steps" in trained_steps(case, "default")
     events = {"step": [23917], "restored_to": [23917], "learning_rate_factor": [1.0],
-              "reason": ["wall-time limit 1020 s reached"]}
+              "reason": [f"wall-time limit {guard:g} s reached"]}
     write_checkpoint({"history": {"events": events}}, case.model_path, {})
-    assert recorded_wall_limit(case) == 1020.0
-    assert "SHORT: the budget's 1020 s guard stopped it at 23917 of 24000 steps" in trained_steps(case, "default")
+    assert recorded_wall_limit(case) == guard
+    assert (f"SHORT: the budget's {guard:g} s guard stopped it at 23917 of {steps} steps"
+            in trained_steps(case, "default"))
     events = {"step": [9000, 23000], "restored_to": [8000, 23000], "learning_rate_factor": [0.5, 1.0],
               "reason": ["loss spike: restored", "wall-time limit 2400 s reached"]}
     write_checkpoint({"history": {"events": events}}, case.model_path, {})
@@ -447,11 +452,12 @@ def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tm
     printed = capsys.readouterr().out
     assert "6 of 10 cases not run yet" in printed
     # each case's line says what its training did, and warns when it fell short of the budget
-    assert "study     done         heights8 (10 steps, 2 s of training) SHORT: it stopped at 10 of 24000" in printed
-    # the fake trainings record 10 steps of the default budget's 24000: named, with their steps
+    full = BUDGETS["default"].iterations
+    assert f"study     done         heights8 (10 steps, 2 s of training) SHORT: it stopped at 10 of {full}" in printed
+    # the fake trainings record 10 steps of the default budget's: named, with their steps
     assert csv[0].endswith(",iterations,train_wall_s,training_sha256") and csv[1].split(",")[-3:-1] == ["10", "1.5"]
     assert re.fullmatch("[0-9a-f]{64}", csv[1].split(",")[-1])
-    assert "Trained fewer than the budget's 24000 steps (4 of 4;" in table and "`heights8` (10 steps)" in table
+    assert f"Trained fewer than the budget's {full} steps (4 of 4;" in table and "`heights8` (10 steps)" in table
     assert main(["study", "cost", *TINY, *out, "--tabulate-only"]) == 2
     assert "--tabulate-only goes with --cfd" in capsys.readouterr().err
 
@@ -464,7 +470,7 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     again; a CSV row without a key (an older study) counts for nothing."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0,0.05"]
-    fakes.steps = 24000  # the default budget's, in full
+    fakes.steps = BUDGETS["default"].iterations  # in full
     assert main(study) == 0
     calls = fakes.train_calls
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
@@ -496,11 +502,11 @@ def test_a_study_row_short_of_its_budget_does_not_stand(tmp_path, fakes, fast_fi
     runs' probes.nc and run.json, the study trains the short runs again, and only them."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
-    fakes.steps = 24000
+    fakes.steps = BUDGETS["default"].iterations
     assert main(study) == 0
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     rows = csv_path.read_text().splitlines()
-    short = [row.replace(",24000,", ",21982,") if row.startswith("heights4,") else row for row in rows]
+    short = [row.replace(f",{fakes.steps},", ",21982,") if row.startswith("heights4,") else row for row in rows]
     assert short != rows
     csv_path.write_text("\n".join(short) + "\n")
     keep_only_what_git_keeps_of_noisy_runs(tmp_path / "results" / "pipe_tiny")
@@ -687,7 +693,7 @@ def test_a_study_stopped_part_way_keeps_the_rows_of_its_finished_cases(tmp_path,
     only the three that had not finished."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
-    fakes.steps, fakes.interrupt_after = 24000, 2
+    fakes.steps, fakes.interrupt_after = BUDGETS["default"].iterations, 2
     assert main(study) == 130
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     rows = csv_path.read_text().splitlines()[1:]
