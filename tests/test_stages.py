@@ -21,6 +21,8 @@ from pipeline.cli import main
 from pipeline.report import code_commit, code_state
 
 TINY = ["--scene", "pipe_tiny"]
+#: The budget `run all` trains: its steps and guard, as the study's messages name them.
+DEFAULT = BUDGETS["default"]
 
 
 @pytest.fixture
@@ -363,7 +365,7 @@ def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noi
 
     def run(level):
         values = {name: level for name in SHOWN}
-        steps = (BUDGETS["default"].iterations, 600.0)
+        steps = (DEFAULT.iterations, 600.0)
         return 640, {"full field": values, "analysis heights (mean)": values}, steps, None
 
     runs = {("heights8", seed, 0.0): run(level) for seed, level in enumerate((1e-2, 3e-2, 2e-2))}
@@ -385,7 +387,7 @@ def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path
 
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights2").with_variant(1, 0.01)
     case.run_dir.mkdir(parents=True)
-    steps, guard = BUDGETS["default"].iterations, BUDGETS["default"].max_wall_s
+    steps, guard = DEFAULT.iterations, DEFAULT.max_wall_s
     case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": guard + 0.4}))
     text = trained_steps(case, "default")
     assert text.startswith(f" (11779 steps, {guard + 0.4:.0f} s of training) SHORT: the budget's {guard:g} s guard "
@@ -409,7 +411,7 @@ def test_a_short_runs_warning_names_the_guard_its_own_record_names(tmp_path, mon
     monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "2400")
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights4").with_variant(2, 0.01)
     case.run_dir.mkdir(parents=True)
-    steps, guard = BUDGETS["default"].iterations, BUDGETS["default"].max_wall_s
+    steps, guard = DEFAULT.iterations, DEFAULT.max_wall_s
     case.scores_path.write_text(json.dumps({"iterations": 23917, "wall_s": guard + 0.1}))
     assert recorded_wall_limit(case) is None  # no model.h5: today's guard, which did not fire
     assert f"SHORT: it stopped at 23917 of {steps} steps" in trained_steps(case, "default")
@@ -452,7 +454,7 @@ def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tm
     printed = capsys.readouterr().out
     assert "6 of 10 cases not run yet" in printed
     # each case's line says what its training did, and warns when it fell short of the budget
-    full = BUDGETS["default"].iterations
+    full = DEFAULT.iterations
     assert f"study     done         heights8 (10 steps, 2 s of training) SHORT: it stopped at 10 of {full}" in printed
     # the fake trainings record 10 steps of the default budget's: named, with their steps
     assert csv[0].endswith(",iterations,train_wall_s,training_sha256") and csv[1].split(",")[-3:-1] == ["10", "1.5"]
@@ -470,7 +472,7 @@ def test_study_sparsity_resumes_from_its_csv_where_a_clone_keeps_only_the_probes
     again; a CSV row without a key (an older study) counts for nothing."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0,0.05"]
-    fakes.steps = BUDGETS["default"].iterations  # in full
+    fakes.steps = DEFAULT.iterations  # in full
     assert main(study) == 0
     calls = fakes.train_calls
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
@@ -502,7 +504,7 @@ def test_a_study_row_short_of_its_budget_does_not_stand(tmp_path, fakes, fast_fi
     runs' probes.nc and run.json, the study trains the short runs again, and only them."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
-    fakes.steps = BUDGETS["default"].iterations
+    fakes.steps = DEFAULT.iterations
     assert main(study) == 0
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     rows = csv_path.read_text().splitlines()
@@ -693,7 +695,7 @@ def test_a_study_stopped_part_way_keeps_the_rows_of_its_finished_cases(tmp_path,
     only the three that had not finished."""
     out = ["--out", str(tmp_path / "results")]
     study = ["study", "sparsity", *TINY, *out, "--noise", "0.05"]
-    fakes.steps, fakes.interrupt_after = BUDGETS["default"].iterations, 2
+    fakes.steps, fakes.interrupt_after = DEFAULT.iterations, 2
     assert main(study) == 130
     csv_path = tmp_path / "results" / "studies" / "sparsity_pipe_tiny.csv"
     rows = csv_path.read_text().splitlines()[1:]

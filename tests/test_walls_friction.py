@@ -210,9 +210,8 @@ def test_simplec_changes_the_sweeps_not_the_step(dense_bed):
     """SIMPLEC's correction coefficient leaves Rhie-Chow and every equation as they
     were: a step converged tightly lands on the same fields as SIMPLE's (measured at
     dt = 5e-4 s: 5e-9 of u_x's RMS, 1e-9 of theta_s's, 2e-10 and below for u_z and
-    eps_s). Where Schaeffer's viscosity is
-    large, the SIMPLE correction hardly moves the bed, and at dt = 2e-3 s its sweeps
-    diverge; SIMPLEC's converge (in 147 sweeps)."""
+    eps_s). Where Schaeffer's viscosity is large, the SIMPLE correction hardly moves
+    the bed, and at dt = 2e-3 s its sweeps diverge; SIMPLEC's converge (in 147 sweeps)."""
     scene, fields = dense_bed
     (simple, _), (simplec, _) = (_step(scene, fields, 5e-4, c) for c in ("simple", "simplec"))
     for name in solver.PRIMARY:
