@@ -334,7 +334,11 @@ METHOD_VARIANTS = {
     # 0.088 -> 0.053, the others worse); from heights2 (twoheights, shown only), over z =
     # 0.05-0.4 m, the wall layer stops slipping (first-column u_z 0.02-0.10 m/s, reference
     # 0.06-0.23) but stays cold (theta_s 0.004-0.03, reference 0.17-0.31), and the full
-    # field moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850.
+    # field moved u_z 0.248 -> 0.191, eps_s 0.414 -> 0.396, theta_s 0.848 -> 0.850. With
+    # 5 % probe noise, over the noisy recipe on pipe (ablation_pipe.md, noisewalls: 32000
+    # iterations, the height split, z = 0.11325 m held out, seed 0), where noisy probes
+    # leave the wall layer slow between the rows, it hurt: 0.0694 -> 0.0796 (+15 %; z u_x
+    # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7).
     "walls": {"walls": True},
     # the residuals weighted by the share of the residual upstream of them in z
     # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:

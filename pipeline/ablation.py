@@ -412,6 +412,11 @@ GROUPS = {
                 "where the rows are few.",
     "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
+    "noisewalls": "As `noiselong` (seed 0, 32000 iterations, the height split), the scene's wall "
+                  "conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`) over the noisy "
+                  "recipe: whether the walls hold the wall layer between the rows, where the noisy "
+                  "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
+                  "0.20925 and 0.42225 m).",
 }
 
 
