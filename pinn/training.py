@@ -180,6 +180,7 @@ class Preset:
     discrepancy_every: int = 250
     discrepancy_band: float = 0.0
     data_warmup_rows: bool = False
+    mirror_probes: bool = False
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -196,7 +197,8 @@ class Preset:
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features", "fourier_sigma",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
-                     "mirror_form", "residual_bands", "walls", "causal_epsilon", "data_warmup_rows")
+                     "mirror_form", "residual_bands", "walls", "causal_epsilon", "data_warmup_rows",
+                     "mirror_probes")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -340,6 +342,16 @@ METHOD_VARIANTS = {
     # leave the wall layer slow between the rows, it hurt: 0.0694 -> 0.0796 (+15 %; z u_x
     # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7).
     "walls": {"walls": True},
+    # each probe averaged with its mirror twin at (-x, z) before training (u_x odd, the
+    # others even; TrainingProblem.with_mirrored_probes): for probes of a scene symmetric
+    # about x = 0, half the noise variance at no cost a step, where ``mirror`` makes the
+    # network symmetric at 2.2-2.5x a step. Measured (ablation_pipe.md, noiseprobes: pipe,
+    # heights8 at 5 % noise over the noisy recipe, 32000 iterations, the mirror-pairs
+    # split, seed 0): raw held-out 0.0586 -> 0.0509 (-13 %; z u_x -1.1, u_z +1.0, eps_s
+    # -2.3, theta_s -0.8; held-out eps_s 0.0715 -> 0.0504). One split: not in the noisy
+    # recipe until a second split and pipe_glass read the same, and, as ``mirror``, only
+    # where the scene and its reference are symmetric about x = 0.
+    "mirrorprobes": {"mirror_probes": True},
     # the residuals weighted by the share of the residual upstream of them in z
     # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:
     # a value set before any run, not chosen. Measured, not kept: from heights2 (pipe,
@@ -632,6 +644,9 @@ class TrainingProblem:
     probe_noise: float = 0.0
     #: Points (2 nz, 2) on the walls where their conditions are residuals (``walls``).
     wall_points: torch.Tensor | None = None
+    #: Each probe's noise variance over R^2 t^2 (P,): 1/2 where it is the mean of a mirror
+    #: pair (``with_mirrored_probes``); None: 1 for every probe.
+    noise_variance_factor: torch.Tensor | None = None
 
     @classmethod
     def from_arrays(cls, scene: Scene, collocation: np.ndarray, probe_points: np.ndarray,
@@ -647,7 +662,31 @@ class TrainingProblem:
         walls = None if self.wall_points is None else self.wall_points.to(dtype)
         return dataclasses.replace(self, collocation=self.collocation.to(dtype),
                                    probe_points=self.probe_points.to(dtype),
-                                   probe_values=self.probe_values.to(dtype), wall_points=walls)
+                                   probe_values=self.probe_values.to(dtype), wall_points=walls,
+                                   noise_variance_factor=self.noise_variance_factor)
+
+    def with_mirrored_probes(self, tolerance: float = 1e-9) -> "TrainingProblem":
+        """The same problem with each probe that has a mirror twin (a probe at (-x, z),
+        x != 0) replaced by the pair's mean, u_x taken as odd in x and u_z, eps_s,
+        theta_s as even, for a scene symmetric about x = 0: the mean of two independent
+        draws m = t (1 + R xi) has half the noise variance (``noise_variance_factor``).
+        Probes without a twin, and those on x = 0, are left as they are."""
+        points = self.probe_points.detach().double().cpu().numpy()
+        values = self.probe_values.detach().double().cpu().numpy()
+        scale = max(float(np.abs(points).max()), 1.0)
+        index = {(round(x / (tolerance * scale)), round(z / (tolerance * scale))): i
+                 for i, (x, z) in enumerate(points)}
+        parity = np.array([-1.0, 1.0, 1.0, 1.0])
+        mirrored, factor = values.copy(), np.ones(len(points))
+        for i, (x, z) in enumerate(points):
+            j = index.get((round(-x / (tolerance * scale)), round(z / (tolerance * scale))))
+            if j is not None and j != i:
+                mirrored[i] = 0.5 * (values[i] + parity * values[j])
+                factor[i] = 0.5
+        like = self.probe_values
+        return dataclasses.replace(self, probe_values=torch.as_tensor(mirrored, dtype=like.dtype, device=like.device),
+                                   noise_variance_factor=torch.as_tensor(factor, dtype=torch.float64,
+                                                                         device=like.device))
 
     def with_walls(self) -> "TrainingProblem":
         """The same problem with the scene's wall points (:func:`pinn.residuals.wall_points`)."""
@@ -855,13 +894,21 @@ def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torc
 
 
 def _floor_parts(problem: TrainingProblem) -> tuple[float, dict[str, torch.Tensor]]:
-    """R^2 / (1 + R^2) and, per data term, each probe's m^2 with the term's own weight."""
+    """R^2 / (1 + R^2) and, per data term, each probe's m^2 with the term's own weight;
+    for a probe that is the mean of a mirror pair (``noise_variance_factor`` f, 1/2;
+    TrainingProblem.with_mirrored_probes) its m^2 times v / (1 + v) over R^2 / (1 + R^2),
+    v = f R^2, so that the share times the part is the probe's own expected (t - m)^2."""
     noise = problem.probe_noise
     u0 = problem.scene.inlet.u_z
     values = problem.probe_values.detach().double()
     weights = (1.0 / u0 ** 2, 1.0 / u0 ** 2, 1.0, problem.temperature_weight.detach().double() / u0 ** 4)
-    return noise ** 2 / (1.0 + noise ** 2), {name: weight * values[:, k] ** 2
-                                              for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+    share = noise ** 2 / (1.0 + noise ** 2)
+    parts = {name: weight * values[:, k] ** 2 for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+    if problem.noise_variance_factor is not None and share > 0.0:
+        variance = noise ** 2 * problem.noise_variance_factor.to(values.device)
+        relative = variance / (1.0 + variance) / share
+        parts = {name: relative * part for name, part in parts.items()}
+    return share, parts
 
 
 def noise_floors(problem: TrainingProblem) -> dict[str, float]:
@@ -1305,6 +1352,8 @@ def train(
 
     if preset.walls:
         problem = problem.with_walls()
+    if preset.mirror_probes:
+        problem = problem.with_mirrored_probes()
     residuals_of = RESIDUAL_FUNCTIONS[budget.residuals]
     if preset.residual_scaling == "local":
         residuals_of = locally_scaled(residuals_of)

@@ -272,7 +272,7 @@ def write_tables(rows: list[dict], directory: Path, scene: str, command: str, it
         "",
         f"Probes `{probes}`" + (f" with relative noise {noise:g} (held-out probes noisy too)" if noise else "")
         + f", seed {seed}, {iterations} iterations per row (the same for every row), "
-        f"one torch thread; machine: {stages.machine_description()}; code: {_commit()}.",
+        f"{_torch_threads()}; machine: {stages.machine_description()}; code: {_commit()}.",
         "",
         f"Command: `{command}`",
         "",
@@ -412,12 +412,24 @@ GROUPS = {
                 "where the rows are few.",
     "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
+    "noiseprobes": "On the paper's 80 x 560 grid (scene `pipe`), heights8 with 5 % relative probe noise, over "
+                   "the noisy recipe (`fast+lbfgs64+soap+discrepancy2se`), 32000 iterations, judged by the "
+                   "mirror-pairs split (`--split pairs`, seed 0: no held-out probe's twin in the fit): each "
+                   "probe averaged with its mirror twin before training (`mirrorprobes`), half the noise "
+                   "variance of the data. Both rows alone on the machine at two torch threads.",
     "noisewalls": "As `noiselong` (seed 0, 32000 iterations, the height split), the scene's wall "
                   "conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`) over the noisy "
                   "recipe: whether the walls hold the wall layer between the rows, where the noisy "
                   "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
                   "0.20925 and 0.42225 m).",
 }
+
+
+def _torch_threads() -> str:
+    """The trainings' torch threads as the table states them ($GRANULAR_PINN_THREADS, which
+    :func:`main` sets to 1 unless it is already set)."""
+    threads = os.environ.get("GRANULAR_PINN_THREADS", "1")
+    return "one torch thread" if threads == "1" else f"{threads} torch threads ($GRANULAR_PINN_THREADS)"
 
 
 def split_tables(directory: Path, scene: str, others: tuple[str, ...] = ()) -> dict[str, dict[int, dict]]:

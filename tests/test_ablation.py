@@ -231,3 +231,10 @@ def test_a_held_out_only_row_trains_no_full_probe_model(tmp_path, monkeypatch):
     text = md_path.read_text()
     assert "`--held-out-only`: no full-probe model was trained" in text
     assert "| fast+soap | 10 | 3.5 | n/a | n/a | n/a |" in text
+
+
+def test_the_tables_state_the_trainings_torch_threads(monkeypatch):
+    monkeypatch.setenv("GRANULAR_PINN_THREADS", "1")
+    assert ablation._torch_threads() == "one torch thread"
+    monkeypatch.setenv("GRANULAR_PINN_THREADS", "2")
+    assert ablation._torch_threads() == "2 torch threads ($GRANULAR_PINN_THREADS)"

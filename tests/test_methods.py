@@ -894,6 +894,70 @@ def test_the_floor_spreads_are_the_scatter_of_the_true_fields_misfit_over_noise_
     assert training.noise_floor_spreads(small_problem(probes=1))["loss_data_u_z"] == pytest.approx(np.sqrt(2.0))
 
 
+def mirror_paired_problem(noise: float, half: int, seed: int = 0) -> tuple[TrainingProblem, np.ndarray]:
+    """``half`` probes at x > 0 and their twins at (-x, z) of a field symmetric about
+    x = 0 (u_x odd), drawn noisy as the sampler draws them; also the true values."""
+    rng = np.random.default_rng(seed)
+    right = np.stack([rng.uniform(0.001, 0.06, half), rng.uniform(0.0, 0.84, half)], axis=1)
+    points = np.concatenate([right, right * [-1.0, 1.0]])
+    core = 1.0 - (points[:, 0] / 0.06) ** 2
+    truth = np.stack([0.3 * points[:, 0] / 0.06 * core, 2.0 * core, 0.1 + 0.3 * core, 1e-3 + 0.05 * (1.0 - core)],
+                     axis=1)
+    measured = truth * (1.0 + noise * rng.standard_normal(truth.shape))
+    measured[:, 3] = np.abs(measured[:, 3])
+    collocation = np.stack([rng.uniform(-0.06, 0.06, 50), rng.uniform(0.0, 0.84, 50)], axis=1)
+    return TrainingProblem.from_arrays(SCENE, collocation, points, measured, dtype=torch.float64,
+                                       probe_noise=noise), truth
+
+
+def test_mirrored_probes_are_the_pair_means_by_hand_and_leave_unpaired_probes_alone():
+    points = np.array([[-0.03, 0.2], [0.03, 0.2], [0.02, 0.5], [0.0, 0.7]])
+    values = np.array([[0.4, 1.0, 0.30, 0.010],
+                       [-0.2, 2.0, 0.10, 0.030],
+                       [0.1, 1.5, 0.20, 0.020],
+                       [0.05, 1.8, 0.25, 0.015]])
+    problem = TrainingProblem.from_arrays(SCENE, points, points, values, dtype=torch.float64, probe_noise=0.05)
+    mirrored = problem.with_mirrored_probes()
+    expected = np.array([[0.3, 1.5, 0.20, 0.020],        # (0.4 - (-0.2)) / 2, then the even means
+                         [-0.3, 1.5, 0.20, 0.020],       # u_x odd: the twin's mean with its sign
+                         [0.1, 1.5, 0.20, 0.020],        # no twin at (-0.02, 0.5)
+                         [0.05, 1.8, 0.25, 0.015]])      # on x = 0: its own twin, left alone
+    np.testing.assert_allclose(mirrored.probe_values.numpy(), expected, rtol=0, atol=1e-15)
+    assert mirrored.noise_variance_factor.tolist() == [0.5, 0.5, 1.0, 1.0]
+    assert problem.noise_variance_factor is None
+    assert mirrored.to(torch.float32).noise_variance_factor is mirrored.noise_variance_factor
+
+
+def test_the_noise_floors_of_mirrored_probes_are_what_the_true_field_reads_against_them():
+    problem, truth = mirror_paired_problem(0.05, half=10000)
+    mirrored = problem.with_mirrored_probes()
+
+    def true_field(points):
+        return training.Fields(*(torch.as_tensor(truth[:, k]) for k in range(4)))
+
+    read, floors = training.data_losses(true_field, mirrored), training.noise_floors(mirrored)
+    plain = training.noise_floors(problem)
+    for name in training.DATA_TERMS:
+        assert float(read[name]) == pytest.approx(floors[name], rel=0.05)
+        assert floors[name] == pytest.approx(0.5 * plain[name], rel=0.05)   # half the variance
+    # and what the exact field reads against exact probes stays zero, floors too
+    exact = TrainingProblem.from_arrays(SCENE, problem.collocation.numpy(), problem.probe_points.numpy(), truth,
+                                        dtype=torch.float64).with_mirrored_probes()
+    assert float(training.data_losses(true_field, exact)["loss_data"]) == pytest.approx(0.0, abs=1e-28)
+    assert set(training.noise_floors(exact).values()) == {0.0}
+
+
+def test_mirrored_probes_are_off_unless_asked_and_change_the_training_when_on(monkeypatch):
+    problem, _ = mirror_paired_problem(0.05, half=20)
+    off, _ = run(BASE, monkeypatch, problem=problem)
+    on, _ = run(dataclasses.replace(BASE, name="mirrored", mirror_probes=True), monkeypatch, problem=problem)
+    averaged, _ = run(BASE, monkeypatch, problem=problem.with_mirrored_probes())
+    assert not same_weights(off, on)
+    assert same_weights(on, averaged)
+    assert "mirror_probes" not in Budget("b", "fast", 10).settings()["preset"]
+    assert PRESETS["fast+mirrorprobes"].mirror_probes
+
+
 def test_a_discrepancy_band_holds_a_factor_inside_it_and_is_the_plain_rule_at_zero():
     from pinn.weighting import DiscrepancyControl
 
