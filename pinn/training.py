@@ -348,9 +348,9 @@ METHOD_VARIANTS = {
     # network symmetric at 2.2-2.5x a step. Measured (ablation_pipe.md, noiseprobes: pipe,
     # heights8 at 5 % noise over the noisy recipe, 32000 iterations, the mirror-pairs
     # split, seed 0): raw held-out 0.0586 -> 0.0509 (-13 %; z u_x -1.1, u_z +1.0, eps_s
-    # -2.3, theta_s -0.8; held-out eps_s 0.0715 -> 0.0504). One split: not in the noisy
-    # recipe until a second split and pipe_glass read the same, and, as ``mirror``, only
-    # where the scene and its reference are symmetric about x = 0.
+    # -2.3, theta_s -0.8; held-out eps_s 0.0715 -> 0.0504); split 1 (seed 1) 0.0506 ->
+    # 0.0494 (-2 %, no quantity resolved: z u_x -1.3, u_z -0.2, eps_s -0.6, theta_s +0.3).
+    # Over both -8 %, inside the margin: not in the noisy recipe.
     "mirrorprobes": {"mirror_probes": True},
     # the residuals weighted by the share of the residual upstream of them in z
     # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:

@@ -414,7 +414,7 @@ GROUPS = {
                 "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
     "noiseprobes": "On the paper's 80 x 560 grid (scene `pipe`), heights8 with 5 % relative probe noise, over "
                    "the noisy recipe (`fast+lbfgs64+soap+discrepancy2se`), 32000 iterations, judged by the "
-                   "mirror-pairs split (`--split pairs`, seed 0: no held-out probe's twin in the fit): each "
+                   "mirror-pairs split (`--split pairs`, seeds 0 and 1: no held-out probe's twin in the fit): each "
                    "probe averaged with its mirror twin before training (`mirrorprobes`), half the noise "
                    "variance of the data. Both rows alone on the machine at two torch threads.",
     "noisewalls": "As `noiselong` (seed 0, 32000 iterations, the height split), the scene's wall "
