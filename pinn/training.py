@@ -41,7 +41,7 @@ import torch
 
 from cfd.errors import SolverFailure
 from cfd.scene import Scene
-from pinn.network import Fields, GranularPINN
+from pinn.network import MIRROR_PARITY, Fields, GranularPINN
 from pinn.residuals import (EQUATIONS, autograd_residuals, jet_residuals, jet_wall_residuals, residual_scales,
                             wall_points)
 from pinn.sampling import CollocationSampler, RowWarmup
@@ -673,13 +673,12 @@ class TrainingProblem:
         Probes without a twin, and those on x = 0, are left as they are."""
         points = self.probe_points.detach().double().cpu().numpy()
         values = self.probe_values.detach().double().cpu().numpy()
-        scale = max(float(np.abs(points).max()), 1.0)
-        index = {(round(x / (tolerance * scale)), round(z / (tolerance * scale))): i
-                 for i, (x, z) in enumerate(points)}
-        parity = np.array([-1.0, 1.0, 1.0, 1.0])
+        keys = [(round(x / tolerance), round(z / tolerance)) for x, z in points]
+        index = {key: i for i, key in enumerate(keys)}
+        parity = np.array(MIRROR_PARITY)
         mirrored, factor = values.copy(), np.ones(len(points))
-        for i, (x, z) in enumerate(points):
-            j = index.get((round(-x / (tolerance * scale)), round(z / (tolerance * scale))))
+        for i, (kx, kz) in enumerate(keys):
+            j = index.get((-kx, kz))
             if j is not None and j != i:
                 mirrored[i] = 0.5 * (values[i] + parity * values[j])
                 factor[i] = 0.5
