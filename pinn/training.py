@@ -53,6 +53,10 @@ LOSS_TERMS = PHYSICS_TERMS + ("loss_data",) + DATA_TERMS + ("loss",)
 #: Floor on the probe temperature in lambda_Th = u0^2 / Th' (m2 s-2), so that a zero
 #: temperature in a foreign probe file cannot make the weight infinite.
 TEMPERATURE_WEIGHT_FLOOR = 1e-12
+#: The floor of a probe's noise variance under ``noise_weights``, as this fraction of the
+#: term's RMS probe value, squared: no probe weighs more than 1 / 0.1^2 = 100 times one
+#: at the RMS value. Set before any run, not chosen.
+NOISE_WEIGHT_FLOOR = 0.1
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,13 @@ class Preset:
       keep the sigmoid weights bit for bit. ``discrepancy_band``: how many standard errors
       of each floor's own scatter (:func:`noise_floor_spreads`) a misfit may lie below or
       above it and hold its factor (0: the plain rule).
+    * ``mirror_probes``: each probe averaged with its mirror twin before training
+      (:meth:`TrainingProblem.with_mirrored_probes`).
+    * ``noise_weights``: for probes that state their noise, each probe's misfit in each
+      data term weighted by the inverse of its own noise variance (generalised least
+      squares, :meth:`TrainingProblem.with_noise_weights`), the true field's expected
+      misfit per term unchanged; a ValueError for exact probes, which have no variance to
+      weigh by, and beside ``data_warmup_rows``, whose interpolated rows have none either.
     """
 
     name: str
@@ -181,6 +192,7 @@ class Preset:
     discrepancy_band: float = 0.0
     data_warmup_rows: bool = False
     mirror_probes: bool = False
+    noise_weights: bool = False
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -198,7 +210,7 @@ RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
                      "mirror_form", "residual_bands", "walls", "causal_epsilon", "data_warmup_rows",
-                     "mirror_probes")
+                     "mirror_probes", "noise_weights")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -352,6 +364,18 @@ METHOD_VARIANTS = {
     # 0.0494 (-2 %, no quantity resolved: z u_x -1.3, u_z -0.2, eps_s -0.6, theta_s +0.3).
     # Over both -8 %, inside the margin: not in the noisy recipe.
     "mirrorprobes": {"mirror_probes": True},
+    # each probe's misfit over its own noise variance (TrainingProblem.with_noise_weights):
+    # with relative noise a probe of small value (the slow, dilute wall layer of u_z and
+    # eps_s, the developed flow's u_x) measures it to a small absolute error, where the
+    # plain mean square lets the fit miss it by as much as the fast core's noise. Its
+    # floor (NOISE_WEIGHT_FLOOR) was set before any run. Measured, not kept
+    # (ablation_pipe.md, noiseweights: pipe, heights8 at 5 % noise over the noisy recipe,
+    # 32000 iterations, the height split): z = 0.11325 m held out (seed 0) raw 0.0694 ->
+    # 0.063 (-9 %, inside the margin; z u_x -6.0, eps_s -2.2, theta_s -1.5), z = 0.42225 m
+    # (seed 2) above the noise 0.0958 -> 0.200 (+108 %; u_x resolved better, z -104, but
+    # u_z +7.0, eps_s +7.1 and theta_s +16.1 worse: held-out theta_s 0.087 -> 0.304);
+    # raw over both +17 %, mixed.
+    "noiseweights": {"noise_weights": True},
     # the residuals weighted by the share of the residual upstream of them in z
     # (causally_weighted), the outlet at exp(-3) of the inlet under an even residual:
     # a value set before any run, not chosen. Measured, not kept: from heights2 (pipe,
@@ -647,6 +671,9 @@ class TrainingProblem:
     #: Each probe's noise variance over R^2 t^2 (P,): 1/2 where it is the mean of a mirror
     #: pair (``with_mirrored_probes``); None: 1 for every probe.
     noise_variance_factor: torch.Tensor | None = None
+    #: Each probe's factor on each data term's squared misfit (P, 4), in the order of
+    #: DATA_TERMS (``with_noise_weights``); None: 1 for every probe.
+    probe_weights: torch.Tensor | None = None
 
     @classmethod
     def from_arrays(cls, scene: Scene, collocation: np.ndarray, probe_points: np.ndarray,
@@ -660,10 +687,11 @@ class TrainingProblem:
     def to(self, dtype: torch.dtype) -> "TrainingProblem":
         """The same problem with its tensors in ``dtype``."""
         walls = None if self.wall_points is None else self.wall_points.to(dtype)
+        weights = None if self.probe_weights is None else self.probe_weights.to(dtype)
         return dataclasses.replace(self, collocation=self.collocation.to(dtype),
                                    probe_points=self.probe_points.to(dtype),
                                    probe_values=self.probe_values.to(dtype), wall_points=walls,
-                                   noise_variance_factor=self.noise_variance_factor)
+                                   noise_variance_factor=self.noise_variance_factor, probe_weights=weights)
 
     def with_mirrored_probes(self, tolerance: float = 1e-9) -> "TrainingProblem":
         """The same problem with each probe that has a mirror twin (a probe at (-x, z),
@@ -686,6 +714,37 @@ class TrainingProblem:
         return dataclasses.replace(self, probe_values=torch.as_tensor(mirrored, dtype=like.dtype, device=like.device),
                                    noise_variance_factor=torch.as_tensor(factor, dtype=torch.float64,
                                                                          device=like.device))
+
+    def with_noise_weights(self, floor: float = NOISE_WEIGHT_FLOOR) -> "TrainingProblem":
+        """The same problem with each probe's misfit in each data term weighted by the
+        inverse of that probe's noise variance, generalised least squares for probes that
+        state their relative noise R: var(m) = R^2 t^2 (times ``noise_variance_factor``),
+        estimated from m^2, so a probe of small value counts as the small absolute error it
+        has. The variance is floored at ``floor`` times the term's RMS probe value, squared,
+        and each term's factors are scaled so that the true field's expected misfit
+        (:func:`noise_floors`) is what it was: only how that misfit is shared among the
+        probes changes. A term whose probes are all zero keeps factor 1."""
+        if self.probe_noise <= 0.0:
+            raise ValueError("noise weights need probes that state their noise (pipeline run sample --noise R); "
+                             "these are exact")
+        plain = dataclasses.replace(self, probe_weights=None)
+        _, parts = _floor_parts(plain)
+        values = self.probe_values.detach().double()
+        variance = values ** 2
+        if self.noise_variance_factor is not None:
+            variance = variance * self.noise_variance_factor.to(values.device)[:, None]
+        floors = floor ** 2 * (values ** 2).mean(dim=0)
+        base = _term_weights(plain)
+        columns = []
+        for k, name in enumerate(DATA_TERMS):
+            part = parts[name]
+            if float(floors[k]) == 0.0:
+                columns.append(torch.ones_like(part))
+                continue
+            factor = 1.0 / ((variance[:, k] + floors[k]) * base[:, k])
+            columns.append(factor * part.sum() / (factor * part).sum())
+        weights = torch.stack(columns, dim=1).to(self.probe_values.dtype)
+        return dataclasses.replace(self, probe_weights=weights)
 
     def with_walls(self) -> "TrainingProblem":
         """The same problem with the scene's wall points (:func:`pinn.residuals.wall_points`)."""
@@ -881,28 +940,44 @@ def data_losses(model: GranularPINN, problem: TrainingProblem) -> dict[str, torc
     u0 = problem.scene.inlet.u_z
     fields = model(problem.probe_points)
     data = problem.probe_values
-    parts = {
-        "loss_data_u_x": (((fields.u_x - data[:, 0]) / u0) ** 2).mean(),
-        "loss_data_u_z": (((fields.u_z - data[:, 1]) / u0) ** 2).mean(),
-        "loss_data_eps_s": ((fields.eps_s - data[:, 2]) ** 2).mean(),
-        "loss_data_theta_s": (problem.temperature_weight * ((fields.theta_s - data[:, 3]) / u0 ** 2) ** 2).mean(),
+    squares = {
+        "loss_data_u_x": ((fields.u_x - data[:, 0]) / u0) ** 2,
+        "loss_data_u_z": ((fields.u_z - data[:, 1]) / u0) ** 2,
+        "loss_data_eps_s": (fields.eps_s - data[:, 2]) ** 2,
+        "loss_data_theta_s": problem.temperature_weight * ((fields.theta_s - data[:, 3]) / u0 ** 2) ** 2,
     }
+    if problem.probe_weights is not None:
+        squares = {name: problem.probe_weights[:, k] * squares[name] for k, name in enumerate(DATA_TERMS)}
+    parts = {name: square.mean() for name, square in squares.items()}
     parts["loss_data"] = parts["loss_data_u_x"] + parts["loss_data_u_z"] + parts["loss_data_eps_s"] \
         + parts["loss_data_theta_s"]
     return parts
 
 
-def _floor_parts(problem: TrainingProblem) -> tuple[float, dict[str, torch.Tensor]]:
-    """R^2 / (1 + R^2) and, per data term, each probe's m^2 with the term's own weight;
-    for a probe that is the mean of a mirror pair (``noise_variance_factor`` f, 1/2;
-    TrainingProblem.with_mirrored_probes) its m^2 times v / (1 + v) over R^2 / (1 + R^2),
-    v = f R^2, so that the share times the part is the probe's own expected (t - m)^2."""
-    noise = problem.probe_noise
+def _term_weights(problem: TrainingProblem) -> torch.Tensor:
+    """Each probe's weight (P, 4) on each data term's squared misfit in :func:`data_losses`,
+    in float64: 1 / u0^2 for the velocities, 1 for eps_s, lambda_Th / u0^4 for theta_s,
+    each times ``probe_weights`` where the problem has them."""
     u0 = problem.scene.inlet.u_z
+    theta = problem.temperature_weight.detach().double() / u0 ** 4
+    weights = torch.stack([torch.full_like(theta, 1.0 / u0 ** 2), torch.full_like(theta, 1.0 / u0 ** 2),
+                           torch.ones_like(theta), theta], dim=1)
+    if problem.probe_weights is not None:
+        weights = weights * problem.probe_weights.detach().double().to(weights.device)
+    return weights
+
+
+def _floor_parts(problem: TrainingProblem) -> tuple[float, dict[str, torch.Tensor]]:
+    """R^2 / (1 + R^2) and, per data term, each probe's m^2 with the term's own weight
+    (:func:`_term_weights`); for a probe that is the mean of a mirror pair
+    (``noise_variance_factor`` f, 1/2; TrainingProblem.with_mirrored_probes) its m^2 times
+    v / (1 + v) over R^2 / (1 + R^2), v = f R^2, so that the share times the part is the
+    probe's own expected (t - m)^2."""
+    noise = problem.probe_noise
     values = problem.probe_values.detach().double()
-    weights = (1.0 / u0 ** 2, 1.0 / u0 ** 2, 1.0, problem.temperature_weight.detach().double() / u0 ** 4)
+    weights = _term_weights(problem)
     share = noise ** 2 / (1.0 + noise ** 2)
-    parts = {name: weight * values[:, k] ** 2 for k, (name, weight) in enumerate(zip(DATA_TERMS, weights))}
+    parts = {name: weights[:, k] * values[:, k] ** 2 for k, name in enumerate(DATA_TERMS)}
     if problem.noise_variance_factor is not None and share > 0.0:
         variance = noise ** 2 * problem.noise_variance_factor.to(values.device)
         relative = variance / (1.0 + variance) / share
@@ -1353,6 +1428,11 @@ def train(
         problem = problem.with_walls()
     if preset.mirror_probes:
         problem = problem.with_mirrored_probes()
+    if preset.noise_weights:
+        if preset.data_warmup_rows:
+            raise ValueError(f"preset {preset.name}: noise_weights and data_warmup_rows do not combine (the "
+                             f"interpolated rows have no noise variance to weigh by)")
+        problem = problem.with_noise_weights()
     residuals_of = RESIDUAL_FUNCTIONS[budget.residuals]
     if preset.residual_scaling == "local":
         residuals_of = locally_scaled(residuals_of)

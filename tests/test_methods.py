@@ -1140,3 +1140,84 @@ def test_the_committed_runs_were_trained_with_the_budget_their_probes_get_now(di
     recorded = json.loads(io.open_dataset(directory / "reconstruction.nc").attrs["settings_json"])
     now = train_stage.budget_for(training.BUDGETS["default"], directory / "probes.nc").settings()
     assert {"budget": recorded["budget"], "preset": recorded["preset"]} == now
+
+
+# -- noise weights: each probe's misfit over its own noise variance -------------------------
+def test_noise_weights_by_hand_are_the_inverse_noise_variances_with_each_terms_floor_kept():
+    points = np.array([[-0.03, 0.2], [0.03, 0.2], [0.02, 0.5], [0.0, 0.7]])
+    values = np.array([[0.0, 0.1, 0.02, 0.30],
+                       [0.0, 1.0, 0.10, 0.10],
+                       [0.0, 2.0, 0.40, 0.01],
+                       [0.0, 2.0, 0.40, 0.001]])
+    problem = TrainingProblem.from_arrays(SCENE, points, points, values, dtype=torch.float64, probe_noise=0.05)
+    weighted = problem.with_noise_weights()
+    # by hand, u_z: mean m^2 = (0.01 + 1 + 4 + 4) / 4 = 2.2525, floor 0.01 * 2.2525 = 0.022525;
+    # each probe's whole weight goes as 1 / (m^2 + floor)
+    whole = training._term_weights(weighted).numpy()
+    inverse = 1.0 / (np.array([0.01, 1.0, 4.0, 4.0]) + 0.022525)
+    np.testing.assert_allclose(whole[:, 1] / whole[0, 1], inverse / inverse[0], rtol=1e-12)
+    # theta_s: the paper's lambda_Th = u0^2 / m is divided out, so again 1 / (m^2 + floor)
+    theta = values[:, 3]
+    inverse = 1.0 / (theta ** 2 + 0.01 * np.mean(theta ** 2))
+    np.testing.assert_allclose(whole[:, 3] / whole[0, 3], inverse / inverse[0], rtol=1e-12)
+    # u_x is exact zero everywhere: no variance to weigh by, factor 1
+    np.testing.assert_array_equal(weighted.probe_weights[:, 0].numpy(), np.ones(4))
+    # the true field's expected misfit per term is what it was
+    for name, floor in training.noise_floors(problem).items():
+        assert training.noise_floors(weighted)[name] == pytest.approx(floor, rel=1e-12)
+    assert weighted.to(torch.float32).probe_weights.dtype == torch.float32
+    assert problem.probe_weights is None
+
+
+def test_noise_weighted_floors_are_what_the_true_field_reads_against_noisy_probes():
+    problem, truth = noisy_problem(probes=20000)
+    weighted = problem.with_noise_weights()
+
+    def true_field(points):
+        return training.Fields(*(torch.as_tensor(truth[:, k]) for k in range(4)))
+
+    read, floors = training.data_losses(true_field, weighted), training.noise_floors(weighted)
+    for name in ("loss_data_u_z", "loss_data_eps_s", "loss_data_theta_s"):
+        assert float(read[name]) == pytest.approx(floors[name], rel=0.05)
+    # the weights move the misfit's share onto the probes of small value: u_z's slowest
+    # tenth of the probes weighs more than its fastest tenth
+    u_z = problem.probe_values[:, 1].numpy()
+    factor = weighted.probe_weights[:, 1].numpy()
+    slow, fast = u_z < np.quantile(u_z, 0.1), u_z > np.quantile(u_z, 0.9)
+    assert factor[slow].mean() > 10.0 * factor[fast].mean()
+
+
+def test_a_weighted_mean_square_is_least_at_the_inverse_variance_weighted_mean():
+    # a model that is one constant c per field: the weighted data term is least where
+    # c = sum(w m) / sum(w), w = 1 / (m^2 + floor), not at the plain mean
+    problem, _ = noisy_problem(probes=200)
+    weighted = problem.with_noise_weights()
+    m = problem.probe_values[:, 2].numpy()
+    w = 1.0 / (m ** 2 + 0.01 * np.mean(m ** 2))
+    best = float(np.sum(w * m) / np.sum(w))
+    constant = torch.tensor(best, dtype=torch.float64, requires_grad=True)
+
+    def field(points):
+        zero = torch.zeros(points.shape[0], dtype=torch.float64)
+        return training.Fields(zero, zero, constant + zero, zero + 1e-3)
+
+    loss = training.data_losses(field, weighted)["loss_data_eps_s"]
+    (gradient,) = torch.autograd.grad(loss, constant)
+    assert abs(float(gradient)) < 1e-12
+    assert abs(best - m.mean()) > 0.01            # and that is not the plain mean
+
+
+def test_noise_weights_are_off_unless_asked_refuse_exact_probes_and_change_the_training_when_on(monkeypatch):
+    problem, _ = noisy_problem(probes=40)
+    off, _ = run(BASE, monkeypatch, problem=problem)
+    preset = dataclasses.replace(BASE, name="weighted", noise_weights=True)
+    on, _ = run(preset, monkeypatch, problem=problem)
+    weighted, _ = run(BASE, monkeypatch, problem=problem.with_noise_weights())
+    assert not same_weights(off, on)
+    assert same_weights(on, weighted)
+    assert "noise_weights" not in Budget("b", "fast", 10).settings()["preset"]
+    assert PRESETS["fast+noiseweights"].noise_weights
+    with pytest.raises(ValueError, match="state their noise"):
+        small_problem().with_noise_weights()
+    with pytest.raises(ValueError, match="do not combine"):
+        run(dataclasses.replace(preset, name="rows", data_warmup_rows=True), monkeypatch, problem=problem)
