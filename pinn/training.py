@@ -352,7 +352,13 @@ METHOD_VARIANTS = {
     # 5 % probe noise, over the noisy recipe on pipe (ablation_pipe.md, noisewalls: 32000
     # iterations, the height split, z = 0.11325 m held out, seed 0), where noisy probes
     # leave the wall layer slow between the rows, it hurt: 0.0694 -> 0.0796 (+15 %; z u_x
-    # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7).
+    # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7). From four heights (heights4) over
+    # SPARSE_RECIPE on pipe (ablation_pipe.md, wallsfour: 32000 iterations, the height
+    # split) it helped: z = 0.11325 m held out (seed 0) 0.337 -> 0.292 (-13 %; held-out u_z
+    # 0.252 -> 0.048, eps_s 0.215 -> 0.416 and theta_s 0.629 -> 0.744 worse), z = 0.42225 m
+    # (seed 2) 0.222 -> 0.120 (-46 %, every quantity better), -32 % over both; on
+    # pipe_glass, where nothing was chosen (wallsglassfour, seed 0), 0.300 -> 0.304 (+2 %,
+    # no clear change; u_z 0.133 -> 0.061, eps_s 0.365 -> 0.506, theta_s 0.465 -> 0.731).
     "walls": {"walls": True},
     # each probe averaged with its mirror twin at (-x, z) before training (u_x odd, the
     # others even; TrainingProblem.with_mirrored_probes): for probes of a scene symmetric

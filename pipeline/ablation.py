@@ -428,6 +428,14 @@ GROUPS = {
                     "unchanged) over the noisy recipe: whether the probes of small value, the slow dilute wall "
                     "layer that the noisy reconstruction leaves slow between the rows, hold it when they "
                     "count at their own small noise.",
+    "wallsfour": "As `fourlong` (heights4 over the sparse layouts' recipe `fast+lbfgs64+soap`, 32000 "
+                 "iterations, the height split, seeds 0 and 2: z = 0.11325 m and 0.42225 m held out), the "
+                 "scene's wall conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`): "
+                 "whether, where the rows are few, the walls' shear holds the hot, slow wall layer that "
+                 "the reconstruction from two rows (`heights2`) leaves cold and slipping between them.",
+    "wallsglassfour": "As `wallsfour` on `pipe_glass` (glass beads and another inlet), where nothing was "
+                      "chosen: heights4 over the sparse layouts' recipe, 32000 iterations, the height split, "
+                      "seed 0 (z = 0.11325 m held out).",
 }
 
 
