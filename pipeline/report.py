@@ -17,7 +17,7 @@ from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 6
+REPORT_VERSION = 7
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -81,6 +81,68 @@ def code_commit() -> str:
     return f"{head}, with uncommitted changes in {', '.join(changed)}" if changed else head
 
 
+def recorded_preset(path: Path) -> dict:
+    """The training preset a ``model.h5`` records (``settings_json``), {} when it records
+    none or cannot be read."""
+    if not path.is_file():
+        return {}
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as handle:
+            settings = handle.attrs.get("settings_json")
+    except OSError:
+        return {}
+    return json.loads(settings).get("preset", {}) if settings else {}
+
+
+def recipe_row(member) -> str:
+    """The preset that trained a run and what it knew beyond the probes and the
+    equations: the scene's wall conditions when it took them (``walls``), else none."""
+    preset = recorded_preset(member.model_path)
+    if not preset:
+        return "n/a (model.h5 records no preset)"
+    walls = ("the scene's wall conditions as residuals (`walls`)" if preset.get("walls")
+             else "none (no boundary conditions, as in the paper)")
+    return f"`{preset.get('name', 'n/a')}`; beyond the probes and the equations: {walls}"
+
+
+def consistency_figures(path: Path, scene) -> dict | str:
+    """``pipeline check --residual``'s figures of the field file at ``path`` against the
+    scene's equations (:func:`pinn.consistency.field_consistency`), or why there are none."""
+    from pinn.consistency import PRIMARY_FIELDS, field_consistency
+
+    try:
+        field, _ = io.read_any_field(path, scene.material)
+        fields = {name: field[name].values for name in PRIMARY_FIELDS}
+        return field_consistency(field[io.X].values, field[io.Z].values, fields, scene)
+    except (ValueError, IndexError) as error:  # BadInput is a ValueError: a file it cannot read
+        return f"n/a ({error})"
+
+
+def consistency_lines(reconstruction: dict | str, reference: dict | str) -> list[str]:
+    """How well the reconstruction satisfies the steady KTGF equations on the reference
+    grid, beside the reference's own figure: the part of a run's quality that a user
+    without the reference can measure everywhere, not only at held-out probes."""
+    lines = ["Physics consistency on the reference grid (`pipeline check --residual`: each equation's RMS "
+             "residual over the RMS of its largest term, 0 for a field that solves the equations, about 1 "
+             "for one that ignores them; the reconstruction's needs no reference field; the reference's, "
+             "beside it, is what a converged CFD solution reads on this grid):", ""]
+    if isinstance(reconstruction, str):
+        return lines + [f"Reconstruction: {reconstruction}", ""]
+    region = f"developed (z > {reconstruction['developed_from_z']:.3g} m)"
+    lines += [f"| equation | reconstruction, {region} | reconstruction, whole | reference, {region} "
+              f"| reference, whole |", "|---|---|---|---|---|"]
+    for equation in reconstruction["developed"]:
+        own = [f"{reconstruction[part][equation]:.3g}" for part in ("developed", "whole")]
+        theirs = (["n/a", "n/a"] if isinstance(reference, str)
+                  else [f"{reference[part][equation]:.3g}" for part in ("developed", "whole")])
+        lines.append(f"| {equation} | " + " | ".join(own + theirs) + " |")
+    if isinstance(reference, str):
+        lines += ["", f"Reference: {reference}"]
+    return lines + [""]
+
+
 def _seconds(value) -> str:
     if value is None:
         return "n/a"
@@ -118,6 +180,7 @@ def run_table(case, member) -> list[str]:
         ("probes", f"`{probes}`, {sampled}, seed {probe_attrs.get('seed', 'n/a')}, "
                    f"noise {probe_attrs.get('noise', 'n/a')}"),
         ("budget", f"`{budget}` on {device}"),
+        ("recipe", recipe_row(member)),
         ("training", f"{_seconds(scores.get('wall_s'))}, {scores.get('iterations', 'n/a')} iterations"),
         ("stage wall times", (", ".join(f"{name} {_seconds(entry.get('wall_s'))}"
                                         for name, entry in stages.items())
@@ -229,12 +292,13 @@ def render_report(case, members: list) -> str:
         "",
         f"Generated {io.now_utc()} by `pipeline run report` (granular-pinn {io.project_version()}, "
         f"commit {code_commit()}). The CFD reference is the truth; the PINN saw only the probes and the "
-        f"physics (no boundary conditions). L2 relative error = sqrt(mean((y_hat - y)^2)) / "
+        f"physics, and the scene's wall conditions where a run's recipe row says so. L2 relative error = sqrt(mean((y_hat - y)^2)) / "
         f"sqrt(mean(y^2)) (SPEC section 5); derived quantities come from the shared closures. "
         f"The paper's figures are for its own reference, so they are a bar to meet, not numbers "
         f"to reproduce. Analysis heights: {', '.join(str(h) for h in ANALYSIS_HEIGHTS)} m.",
         "",
     ]
+    reference = consistency_figures(case.reference_path, case.scene) if members else None
     for member in members:
         probes, noise = member.probes, member.variant.startswith("_noise")
         scores = json.loads(member.scores_path.read_text())
@@ -244,6 +308,7 @@ def render_report(case, members: list) -> str:
         lines += [""] + score_tables(probes, scores, noise) + [""]
         validation = json.loads(member.validation_path.read_text()) if member.validation_path.is_file() else None
         lines += validation_lines(probes, scores, validation)
+        lines += consistency_lines(consistency_figures(member.reconstruction_path, case.scene), reference)
         manifest = member.figures_dir / "manifest.json"
         present = json.loads(manifest.read_text()).get("figures", []) if manifest.is_file() else []
         for name, caption in FIGURE_CAPTIONS:

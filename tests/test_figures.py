@@ -1,8 +1,10 @@
 """The figure set and the report: every PNG of the paper's set is written from the
 run's files, a missing training history gives a figure that says so, and the report
-puts the run's scores beside the paper's SPEC section 5 figures."""
+puts the run's scores beside the paper's SPEC section 5 figures, names the recipe and
+reads each reconstruction's physics consistency."""
 
 import json
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 
 from _synthetic_fields import SCENE, FakeStages, perturbed, synthetic_reference
 from pipeline import figures, io, report, stages
+from pipeline.cli import main
 from pipeline.sample import sample_probes
 from pipeline.score import score
 
@@ -78,6 +81,57 @@ def test_the_report_sets_the_scores_beside_the_papers(tmp_path, monkeypatch, cap
         assert f"(heights8/figures/{name})" in text
         assert (out / "pipe_tiny" / "heights8" / "figures" / name).is_file()
     assert "budget | `default` on cpu" in text and "logical cores" in text
+
+
+def test_the_report_reads_each_reconstructions_physics_consistency_as_the_check_command_does(
+        tmp_path, monkeypatch, capsys):
+    """The report's table is ``pipeline check --residual`` of the reconstruction and of
+    the reference. The fake reconstruction is the reference with 2 % noise in every cell,
+    whose differences break the z-momentum balance that the smooth field nearly keeps."""
+    FakeStages().install(monkeypatch)
+    out = tmp_path / "results"
+    assert stages.main(stages.argparse.Namespace(
+        command="run", stage="all", scene="pipe_tiny", out=out, probes="heights8", reference=None, var=[],
+        budget="default", device="cpu", seed=0, noise=0.0)) == 0
+    text = (out / "pipe_tiny" / "report.md").read_text()
+    capsys.readouterr()
+    figures_of = {}
+    for name, path in (("reconstruction", out / "pipe_tiny" / "heights8" / "reconstruction.nc"),
+                       ("reference", out / "reference" / "pipe_tiny.nc")):
+        assert main(["check", str(path), "--residual", "--scene", "pipe_tiny", "--json"]) == 0
+        figures_of[name] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "Physics consistency on the reference grid" in text
+    for equation in ("mass", "momentum_x", "momentum_z", "energy"):
+        row = " | ".join(f"{figures_of[name][part][equation]:.3g}" for name in ("reconstruction", "reference")
+                         for part in ("developed", "whole"))
+        assert f"| {equation} | {row} |" in text
+    developed = {name: figures_of[name]["developed"]["momentum_z"] for name in figures_of}
+    assert developed["reconstruction"] > 2 * developed["reference"], developed
+
+
+def test_the_report_says_why_a_field_has_no_consistency_figures(tmp_path):
+    (tmp_path / "bad.nc").write_text("not a NetCDF file")
+    note = report.consistency_figures(tmp_path / "bad.nc", SCENE)
+    assert note.startswith("n/a (") and "bad.nc" in note
+    lines = report.consistency_lines(note, report.consistency_figures(tmp_path / "missing.nc", SCENE))
+    assert any(line.startswith("Reconstruction: n/a (") for line in lines)
+
+
+def test_the_report_names_the_recipe_and_whether_it_took_the_walls(tmp_path):
+    """The report's header says the PINN saw the wall conditions only where a run's recipe
+    row says so: the row reads the preset that ``model.h5`` records."""
+    def member(preset):
+        path = tmp_path / f"{len(list(tmp_path.iterdir()))}.h5"
+        with h5py.File(path, "w") as handle:
+            if preset is not None:
+                handle.attrs["settings_json"] = json.dumps({"preset": preset})
+        return SimpleNamespace(model_path=path)
+
+    walls = report.recipe_row(member({"name": "fast+lbfgs64+soap+walls", "walls": True}))
+    assert walls.startswith("`fast+lbfgs64+soap+walls`") and "the scene's wall conditions" in walls
+    assert "no boundary conditions" in report.recipe_row(member({"name": "fast+lbfgs64+soap"}))
+    assert report.recipe_row(member(None)).startswith("n/a")
+    assert report.recipe_row(SimpleNamespace(model_path=tmp_path / "absent.h5")).startswith("n/a")
 
 
 def test_history_in_the_training_stages_checkpoint_layout(tmp_path):
