@@ -149,6 +149,11 @@ class Preset:
       above it and hold its factor (0: the plain rule).
     * ``mirror_probes``: each probe averaged with its mirror twin before training
       (:meth:`TrainingProblem.with_mirrored_probes`).
+    * ``residual_norm``: "square" (paper: each equation's mean squared residual) or
+      "pseudo_huber", each residual r replaced by r sqrt(2 / (1 + sqrt(1 + (r / delta)^2)))
+      so that its square is the pseudo-Huber loss 2 delta^2 (sqrt(1 + (r / delta)^2) - 1):
+      quadratic below delta, linear above it, delta the median |r| of the equation over the
+      step's points (no gradient through delta; :func:`robustly_normed`).
     * ``noise_weights``: for probes that state their noise, each probe's misfit in each
       data term weighted by the inverse of its own noise variance (generalised least
       squares, :meth:`TrainingProblem.with_noise_weights`), the true field's expected
@@ -193,6 +198,7 @@ class Preset:
     data_warmup_rows: bool = False
     mirror_probes: bool = False
     noise_weights: bool = False
+    residual_norm: str = "square"
 
     def learning_rate_at(self, step: int, total: int) -> float:
         if self.warmup and step < self.warmup:
@@ -210,7 +216,7 @@ RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "fourier_features",
                      "weight_factorisation", "collocation_sampling", "rad_every", "rad_k", "rad_c",
                      "residual_scaling", "data_discrepancy", "discrepancy_every", "discrepancy_band",
                      "mirror_form", "residual_bands", "walls", "causal_epsilon", "data_warmup_rows",
-                     "mirror_probes", "noise_weights")
+                     "mirror_probes", "noise_weights", "residual_norm")
 
 PRESETS = {
     # The paper: Adam at 1e-4, constant, every collocation point every step.
@@ -389,6 +395,11 @@ METHOD_VARIANTS = {
     # (1.3e-3 -> 5.6e-5; the entry 9.8e-2 -> 2.6e-3) and the data misfit rose eightfold
     # (9.0e-6 -> 6.9e-5); the wall layer stayed cold (theta_s 0.003 -> 0.0035).
     "causal": {"causal_epsilon": 3.0},
+    # each residual under the pseudo-Huber loss about its equation's median |r| over the
+    # step's points (robustly_normed): the granular shock at the entry costs in proportion
+    # to its residual, not its square, so the developed flow's small residuals are not
+    # drowned by it. The median was set before any run, not chosen.
+    "huberres": {"residual_norm": "pseudo_huber"},
     # the data warm-up also fits the probe rows interpolated linearly in z between them
     # (the row_starts diagnostic's start, inside the recipe's own schedule). Measured,
     # not kept: over the sparse layouts' recipe (fast+lbfgs64+soap) on pipe, heights4,
@@ -932,6 +943,48 @@ def causally_weighted(residuals_of, epsilon: float):
     return weighted
 
 
+def pseudo_huber_factor(residual: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """sqrt(2 / (1 + sqrt(1 + (r / delta)^2))): r times it squares to the pseudo-Huber
+    loss 2 delta^2 (sqrt(1 + (r / delta)^2) - 1), 1 at r = 0 and smooth through it."""
+    return (2.0 / (1.0 + (1.0 + (residual / delta) ** 2).sqrt())).sqrt()
+
+
+#: delta's floor, as a fraction of the equation's global scale (a residual that
+#: vanishes at most points, u_x's on the axis, would otherwise have delta 0).
+PSEUDO_HUBER_FLOOR = 1e-12
+
+
+def robustly_normed(residuals_of):
+    """``residuals_of`` with every equation's residual r at each point replaced by
+    r :func:`pseudo_huber_factor` (r, delta), delta the median |r| of that equation over
+    the step's points, no gradient through delta (``residual_norm = "pseudo_huber"``):
+    the mean square of the result is the pseudo-Huber loss about delta, with the
+    gradient of that loss (the factor itself is differentiated).
+
+    Why: the cold inlet stream meets the no-slip walls in an oblique granular shock from
+    each inlet corner (README, the CFD reference), which a smooth network can only smear.
+    The residual of a smeared jump grows as its width shrinks, and under the mean square
+    the entry holds most of each equation's loss, so that the developed flow's residuals,
+    100 to 1000 times smaller, hardly count (``pipeline check --residual`` of the committed
+    heights2 field: z-momentum and energy met to 78 % and 59 % of their largest terms there).
+    Linear above delta, a residual's cost grows as its size, as the L1 norm natural to
+    conservation laws with shocks would have it; quadratic below, as the mean square."""
+
+    def normed(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError("robustly normed residuals have no separate terms")
+        residuals = residuals_of(model, points, scene)
+        scales = residual_scales(scene)
+        out = {}
+        for equation, residual in residuals.items():
+            with torch.no_grad():
+                delta = residual.abs().median().clamp(min=PSEUDO_HUBER_FLOOR * scales[equation])
+            out[equation] = residual * pseudo_huber_factor(residual, delta)
+        return out
+
+    return normed
+
+
 def band_rms(values: torch.Tensor, height_fraction: torch.Tensor, bands: int) -> torch.Tensor:
     """At each point, the RMS of ``values`` over the points in its band: the band of
     ``height_fraction`` (z / H, in [0, 1]) among ``bands`` of equal height."""
@@ -1450,6 +1503,10 @@ def train(
         raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
     if preset.causal_epsilon:
         residuals_of = causally_weighted(residuals_of, preset.causal_epsilon)
+    if preset.residual_norm == "pseudo_huber":
+        residuals_of = robustly_normed(residuals_of)
+    elif preset.residual_norm != "square":
+        raise ValueError(f"unknown residual norm {preset.residual_norm!r}")
     compute_terms = compiled_loss_terms(model, problem, budget.compile, residuals_of)
     polish_start = total - min(preset.polish_iterations, total)
     polish = Polish(model, problem, preset, polish_start, compute_terms, budget.compile, residuals_of)

@@ -436,6 +436,11 @@ GROUPS = {
     "wallsglassfour": "As `wallsfour` on `pipe_glass` (glass beads and another inlet), where nothing was "
                       "chosen: heights4 over the sparse layouts' recipe, 32000 iterations, the height split, "
                       "seed 0 (z = 0.11325 m held out).",
+    "huberfour": "As `wallsfour` (heights4, 32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m "
+                 "and 0.42225 m held out), over the sparse layouts' recipe with the walls "
+                 "(`fast+lbfgs64+soap+walls`), each residual under the pseudo-Huber loss about its "
+                 "equation's median (`huberres`): whether the entry's granular shock, costed in proportion "
+                 "to its residual and not its square, leaves the developed flow's balance room to count.",
 }
 
 

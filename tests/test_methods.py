@@ -516,7 +516,7 @@ def test_methods_added_later_are_recorded_only_when_set():
     existed; one with a method on records it."""
     fast = dataclasses.replace(training.BUDGETS["default"], preset="fast")
     assert not set(training.RECORDED_WHEN_SET) & set(fast.settings()["preset"])
-    for method in ("soap", "fourier", "rwf", "rad", "causal"):
+    for method in ("soap", "fourier", "rwf", "rad", "causal", "huberres"):
         recorded = training.BUDGETS[f"default+{method}"].settings()["preset"]
         assert all(recorded[key] == value for key, value in training.METHOD_VARIANTS[method].items())
 
@@ -674,6 +674,55 @@ def test_causal_weighting_changes_the_training(monkeypatch):
     assert not same_weights(both, weighted)
     assert all(np.isfinite(result.state["history"]["log"]["loss"]))
     assert training.variant_preset("fast", ("causal",)).causal_epsilon == 3.0
+
+
+def test_pseudo_huber_residuals_by_hand():
+    """Residuals 0.001, -0.002, 0.004, 0.03 and 1 S of each equation: the median |r| is
+    delta = 0.004 S. The factor sqrt(2 / (1 + sqrt(1 + (r / delta)^2))) at r = 1 S is
+    sqrt(2 / (1 + sqrt(62501))) = sqrt(2 / 251.002) = 0.0892641; at r = 0.001 S it is
+    sqrt(2 / (1 + sqrt(1.0625))) = sqrt(2 / 2.030776) = 0.992395. Each residual's square
+    is then the pseudo-Huber loss 2 delta^2 (sqrt(1 + (r / delta)^2) - 1): 1 S becomes
+    0.0892641 S, whose square, 0.0079681 S^2, is 2 delta |r| = 0.008 S^2 to 0.4 %:
+    linear in r, where the mean square would have cost 1 S^2."""
+    scene = load_scene("pipe_tiny")
+    scale = residual_scales(scene)
+    equations = ("mass", "momentum_x", "momentum_z", "energy")
+    raw = torch.tensor([0.001, -0.002, 0.004, 0.03, 1.0], dtype=torch.float64)
+
+    def residuals(model, points, scene, *, terms=False):
+        return {eq: raw * scale[eq] for eq in equations}
+
+    normed = training.robustly_normed(residuals)(None, torch.zeros(5, 2), scene)
+    delta = 0.004
+    for eq in equations:
+        values = (normed[eq] / scale[eq]).numpy()
+        assert np.allclose(values[[0, 4]], [0.001 * 0.992395, 0.0892641], rtol=1e-6)
+        assert np.allclose(values ** 2, 2 * delta ** 2 * (np.sqrt(1 + (raw.numpy() / delta) ** 2) - 1), rtol=1e-12)
+        assert np.all(np.sign(values) == np.sign(raw.numpy()))
+    with pytest.raises(ValueError, match="no separate terms"):
+        training.robustly_normed(residuals)(None, torch.zeros(5, 2), scene, terms=True)
+
+
+def test_the_pseudo_huber_gradient_is_the_losss_own():
+    """With delta held fixed, d/dr of the normed residual's square is the pseudo-Huber
+    loss's derivative 2 r / sqrt(1 + (r / delta)^2), worked by autograd through the
+    factor: the L-BFGS finish's line search sees a loss and its own gradient."""
+    r = torch.tensor([-0.3, 0.01, 2.0], dtype=torch.float64, requires_grad=True)
+    delta = torch.tensor(0.05, dtype=torch.float64)
+    (r * training.pseudo_huber_factor(r, delta)).pow(2).sum().backward()
+    expected = 2 * r.detach() / torch.sqrt(1 + (r.detach() / delta) ** 2)
+    assert torch.allclose(r.grad, expected, rtol=1e-12)
+
+
+def test_pseudo_huber_residuals_change_the_training_and_an_unknown_norm_is_named(monkeypatch):
+    huber = dataclasses.replace(BASE, name="huber", residual_norm="pseudo_huber")
+    plain, _ = run(BASE, monkeypatch)
+    normed, result = run(huber, monkeypatch)
+    assert not same_weights(plain, normed)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    assert training.variant_preset("fast", ("huberres",)).residual_norm == "pseudo_huber"
+    with pytest.raises(ValueError, match="unknown residual norm 'cubic'"):
+        run(dataclasses.replace(BASE, name="cubic", residual_norm="cubic"), monkeypatch)
 
 
 def test_band_rms_of_each_points_band():
