@@ -398,7 +398,11 @@ METHOD_VARIANTS = {
     # each residual under the pseudo-Huber loss about its equation's median |r| over the
     # step's points (robustly_normed): the granular shock at the entry costs in proportion
     # to its residual, not its square, so the developed flow's small residuals are not
-    # drowned by it. The median was set before any run, not chosen.
+    # drowned by it. The median was set before any run, not chosen. Measured, not kept
+    # (ablation_pipe.md, huberfour: pipe, heights4 over fast+lbfgs64+soap+walls, 32000
+    # iterations, the height split): z = 0.11325 m held out (seed 0) 0.292 -> 0.481
+    # (+65 %; held-out u_z 0.048 -> 0.15, theta_s 0.744 -> 0.955), z = 0.42225 m (seed 2)
+    # 0.120 -> 0.141 (+18 %; theta_s 0.072 -> 0.052, u_z and eps_s worse), +40 % over both.
     "huberres": {"residual_norm": "pseudo_huber"},
     # the data warm-up also fits the probe rows interpolated linearly in z between them
     # (the row_starts diagnostic's start, inside the recipe's own schedule). Measured,
@@ -968,7 +972,9 @@ def robustly_normed(residuals_of):
     100 to 1000 times smaller, hardly count (``pipeline check --residual`` of the committed
     heights2 field: z-momentum and energy met to 78 % and 59 % of their largest terms there).
     Linear above delta, a residual's cost grows as its size, as the L1 norm natural to
-    conservation laws with shocks would have it; quadratic below, as the mean square."""
+    conservation laws with shocks would have it; quadratic below, as the mean square.
+    Measured: from four heights it makes the held-out probes worse (:data:`METHOD_VARIANTS`,
+    huberres)."""
 
     def normed(model, points, scene, *, terms: bool = False):
         if terms:
