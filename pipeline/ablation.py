@@ -441,6 +441,10 @@ GROUPS = {
                  "(`fast+lbfgs64+soap+walls`), each residual under the pseudo-Huber loss about its "
                  "equation's median (`huberres`): whether the entry's granular shock, costed in proportion "
                  "to its residual and not its square, leaves the developed flow's balance room to count.",
+    "rowswalls": "As `huberfour` (heights4 over `fast+lbfgs64+soap+walls`, 32000 iterations, the height "
+                 "split, seeds 0 and 2), the data warm-up also fitting the probe rows interpolated linearly "
+                 "in z (`rowwarmup`, measured without the walls in `rowsfour`): whether a start whose wall "
+                 "layer is hot between the rows keeps it hot when the walls' shear is there to heat it.",
 }
 
 
