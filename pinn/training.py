@@ -411,7 +411,9 @@ METHOD_VARIANTS = {
     # z = 0.11325 m held out (seed 0) 0.544 -> 0.368 (-32 %), z = 0.42225 m (seed 2)
     # 0.184 -> 0.478 (+160 %: held-out theta_s 0.119 -> 0.81, eps_s 0.108 -> 0.29), +33 %
     # over both. Between 0.11325 and 0.82725 m the linear start is far from the
-    # development, and the physics does not undo it.
+    # development, and the physics does not undo it. Over the sparse recipe with the
+    # walls (rowswalls, 32000 iterations, the same splits) neither: 0.292 -> 0.290 (-1 %)
+    # and 0.120 -> 0.353 (+195 %; held-out eps_s 0.069 -> 0.259, theta_s 0.072 -> 0.533).
     "rowwarmup": {"data_warmup_rows": True},
     # for noisy probes: no data term fitted below the probes' own noise (Morozov).
     # Measured (ablation_pipe.md, heights8 at 5 % noise over fast+lbfgs64+soap, noisy
