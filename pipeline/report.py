@@ -298,7 +298,7 @@ def render_report(case, members: list) -> str:
         f"to reproduce. Analysis heights: {', '.join(str(h) for h in ANALYSIS_HEIGHTS)} m.",
         "",
     ]
-    reference = consistency_figures(case.reference_path, case.scene) if members else None
+    reference = consistency_figures(case.reference_path, case.scene)
     for member in members:
         probes, noise = member.probes, member.variant.startswith("_noise")
         scores = json.loads(member.scores_path.read_text())
