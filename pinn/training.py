@@ -346,7 +346,10 @@ METHOD_VARIANTS = {
     # 0.42225 m 0.204 -> 0.204 (-0 %). From heights2 (shown only) the wall layer empties
     # further (eps_s 0.003-0.006 at z = 0.2 m over the first three columns, 0.013 without)
     # and stays cold (first column theta_s 0.006-0.065 over z = 0.05-0.4 m); full field
-    # u_z 0.248 -> 0.246, eps_s 0.414 -> 0.411, theta_s 0.848 -> 0.858.
+    # u_z 0.248 -> 0.246, eps_s 0.414 -> 0.411, theta_s 0.848 -> 0.858. Over the walls
+    # too (kineticwalls, heights2 on pipe_coarse, 9000 iterations, the pairs split), where
+    # no slip keeps the layer sheared: held-out 0.105 -> 0.142 (+35 %), the layer colder
+    # still (first column theta_s 0.0037 at z = 0.2 m, 0.0055 without; the CFD 0.25).
     "kineticres": {"residual_scaling": "kinetic"},
     # the scene's wall conditions as residuals (beyond the paper: it has no boundary
     # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =

@@ -445,6 +445,11 @@ GROUPS = {
                  "split, seeds 0 and 2), the data warm-up also fitting the probe rows interpolated linearly "
                  "in z (`rowwarmup`, measured without the walls in `rowsfour`): whether a start whose wall "
                  "layer is hot between the rows keeps it hot when the walls' shear is there to heat it.",
+    "kineticwalls": "As `kinetictwo` (heights2 on `pipe_coarse`, 9000 iterations, the pairs split; shown "
+                    "only), over the recipe with the scene's wall conditions (`fast+lbfgs64+soap+walls`): "
+                    "the energy residual over the network's own eps_s sqrt(theta_s) (`kineticres`), under "
+                    "which a cold layer's shear production no longer vanishes, where no slip keeps the "
+                    "wall layer sheared.",
 }
 
 
