@@ -62,6 +62,15 @@ def same_weights(a: GranularPINN, b: GranularPINN) -> bool:
     return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
 
 
+def trains_otherwise(preset: Preset, monkeypatch, *others: GranularPINN) -> GranularPINN:
+    """``preset``'s weights after :func:`run`, asserted to differ from each of ``others``
+    with a finite loss at every logged step."""
+    model, result = run(preset, monkeypatch)
+    assert not any(same_weights(model, other) for other in others)
+    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    return model
+
+
 def resumes_exactly(preset: Preset, monkeypatch, straight: GranularPINN, stop_after: int) -> bool:
     """Stopped after ``stop_after`` of 30 steps and resumed from its last checkpoint into
     differently initialised weights, the run ends on ``straight``'s weights bit for bit."""
@@ -620,15 +629,12 @@ def test_energy_residual_scalings_change_the_training(monkeypatch):
     """Through train(): the temperature and the kinetic scalings each give another
     trajectory than the global scale and than each other, with finite losses; the method
     ``thetares`` names the temperature scaling."""
-    thermal = dataclasses.replace(BASE, name="thermal", residual_scaling="temperature")
     plain, _ = run(BASE, monkeypatch)
-    scaled, result = run(thermal, monkeypatch)
-    assert not same_weights(plain, scaled)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    scaled = trains_otherwise(dataclasses.replace(BASE, name="thermal", residual_scaling="temperature"),
+                              monkeypatch, plain)
     assert training.variant_preset("fast", ("thetares",)).residual_scaling == "temperature"
-    kinetic, result = run(dataclasses.replace(BASE, name="kinetic", residual_scaling="kinetic"), monkeypatch)
-    assert not same_weights(kinetic, scaled) and not same_weights(kinetic, plain)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    trains_otherwise(dataclasses.replace(BASE, name="kinetic", residual_scaling="kinetic"), monkeypatch,
+                     plain, scaled)
 
 
 def test_causal_weights_by_hand():
@@ -667,12 +673,9 @@ def test_causal_weighting_changes_the_training(monkeypatch):
     the temperature scaling; the method ``causal`` names it."""
     causal = dataclasses.replace(BASE, name="causal", causal_epsilon=3.0)
     plain, _ = run(BASE, monkeypatch)
-    weighted, result = run(causal, monkeypatch)
-    assert not same_weights(plain, weighted)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
-    both, result = run(dataclasses.replace(causal, name="both", residual_scaling="temperature"), monkeypatch)
-    assert not same_weights(both, weighted)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    weighted = trains_otherwise(causal, monkeypatch, plain)
+    trains_otherwise(dataclasses.replace(causal, name="both", residual_scaling="temperature"), monkeypatch,
+                     weighted)
     assert training.variant_preset("fast", ("causal",)).causal_epsilon == 3.0
 
 
@@ -715,11 +718,10 @@ def test_the_pseudo_huber_gradient_is_the_losss_own():
 
 
 def test_pseudo_huber_residuals_change_the_training_and_an_unknown_norm_is_named(monkeypatch):
-    huber = dataclasses.replace(BASE, name="huber", residual_norm="pseudo_huber")
+    """Through train(): the pseudo-Huber norm gives another trajectory than the mean
+    square, with finite losses; ``huberres`` names it; an unknown norm is refused by name."""
     plain, _ = run(BASE, monkeypatch)
-    normed, result = run(huber, monkeypatch)
-    assert not same_weights(plain, normed)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    trains_otherwise(dataclasses.replace(BASE, name="huber", residual_norm="pseudo_huber"), monkeypatch, plain)
     assert training.variant_preset("fast", ("huberres",)).residual_norm == "pseudo_huber"
     with pytest.raises(ValueError, match="unknown residual norm 'cubic'"):
         run(dataclasses.replace(BASE, name="cubic", residual_norm="cubic"), monkeypatch)
@@ -756,13 +758,12 @@ def test_local_residual_scaling_changes_the_training_and_lowers_its_loss(monkeyp
 
 
 def test_band_residual_scaling_changes_the_training(monkeypatch):
-    band = dataclasses.replace(BASE, name="band", residual_scaling="band", residual_bands=4)
-    local = dataclasses.replace(BASE, name="local", residual_scaling="local")
+    """Through train(): the z-band scale gives another trajectory than the global and the
+    pointwise scales, with finite losses."""
     plain, _ = run(BASE, monkeypatch)
-    banded, result = run(band, monkeypatch)
-    pointwise, _ = run(local, monkeypatch)
-    assert not same_weights(banded, plain) and not same_weights(banded, pointwise)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    pointwise, _ = run(dataclasses.replace(BASE, name="local", residual_scaling="local"), monkeypatch)
+    trains_otherwise(dataclasses.replace(BASE, name="band", residual_scaling="band", residual_bands=4),
+                     monkeypatch, plain, pointwise)
 
 
 def test_wall_conditions_change_the_training_and_are_met_closer(monkeypatch):
@@ -771,11 +772,8 @@ def test_wall_conditions_change_the_training_and_are_met_closer(monkeypatch):
     no-slip condition closer than the same steps without it."""
     from pinn.residuals import jet_wall_residuals
 
-    walled_preset = dataclasses.replace(BASE, name="walls", walls=True)
     plain, _ = run(BASE, monkeypatch)
-    walled, result = run(walled_preset, monkeypatch)
-    assert not same_weights(plain, walled)
-    assert all(np.isfinite(result.state["history"]["log"]["loss"]))
+    walled = trains_otherwise(dataclasses.replace(BASE, name="walls", walls=True), monkeypatch, plain)
     problem = small_problem().with_walls()
 
     def wall_misfit(model):
