@@ -124,7 +124,10 @@ class Preset:
       "band", over that size's RMS in the point's z-band, one of ``residual_bands`` of
       equal height (:func:`locally_scaled` with ``bands``), or "temperature" and
       "kinetic", the energy residual alone over the network's own theta_s or eps_s
-      sqrt(theta_s) at each point (:func:`energy_scaled`).
+      sqrt(theta_s) at each point (:func:`energy_scaled`), or "rooted" and "unit", the
+      residuals' values kept and their gradient that of the energy balance per
+      sqrt(theta_s), or per eps_s sqrt(theta_s) and the momentum per eps_s
+      (:func:`residuals_per_unit`).
     * ``causal_epsilon`` (0: off): each collocation point's residuals reweighted by how
       much of the step's squared residual lies upstream of it in z, the flow's marching
       direction (:func:`causally_weighted`), so that the entry is resolved before the
@@ -351,6 +354,18 @@ METHOD_VARIANTS = {
     # no slip keeps the layer sheared: held-out 0.105 -> 0.142 (+35 %), the layer colder
     # still (first column theta_s 0.0037 at z = 0.2 m, 0.0055 without; the CFD 0.25).
     "kineticres": {"residual_scaling": "kinetic"},
+    # the residuals' values kept, their gradient that of the energy balance per
+    # sqrt(theta_s) (rootres), or per eps_s sqrt(theta_s) and the momentum balances per
+    # eps_s (unitres) (residuals_per_unit): a sheared layer's cold root, and a
+    # decelerating layer's empty one, no longer attract the descent. Measured, not kept
+    # (ablation_pipe.md, rootwalls: heights2 on pipe_coarse over fast+lbfgs64+soap+walls,
+    # 9000 iterations, the pairs split, shown only): held-out 0.105 -> 0.161 (+53 %) and
+    # 0.190 (+81 %); the wall layer no warmer beyond z = 0.05 m (first column theta_s at
+    # z = 0.2 m 0.0055 -> 0.0087 and 0.0093, the CFD 0.25) and emptier (eps_s 0.013 ->
+    # 0.0089 and 0.0047, the CFD 0.02); full field u_z 0.191 -> 0.180 and 0.214, eps_s
+    # 0.396 -> 0.391 and 0.411, theta_s 0.850 -> 0.843 and 0.823.
+    "rootres": {"residual_scaling": "rooted"},
+    "unitres": {"residual_scaling": "unit"},
     # the scene's wall conditions as residuals (beyond the paper: it has no boundary
     # conditions). Measured, not kept (ablation_pipe.md, wallsheight, as bandres): z =
     # 0.11325 m held out 0.0416 -> 0.0484 (+16 %), z = 0.42225 m 0.204 -> 0.204 (+0 %; u_z
@@ -904,6 +919,66 @@ def energy_scaled(residuals_of, size: str = "temperature"):
         return residuals
 
     return scaled
+
+
+def held_ratio(size: torch.Tensor) -> torch.Tensor:
+    """size_held / size, size_held = size without its gradient: exactly 1 in value,
+    d/dsize = -1 / size. r times it squares to r^2 in value, with the gradient of
+    size_held^2 (r / size)^2 (:func:`residuals_per_unit`)."""
+    size = size.clamp(min=torch.finfo(size.dtype).tiny)
+    return size.detach() / size
+
+
+#: What each equation's residual is divided by in its gradient under
+#: :func:`residuals_per_unit`, per ``residual_scaling``, from the network's own fields.
+PER_UNIT_SIZES = {
+    "rooted": {"energy": lambda fields: fields.theta_s.sqrt()},
+    "unit": {"energy": lambda fields: fields.eps_s * fields.theta_s.sqrt(),
+             "momentum_x": lambda fields: fields.eps_s, "momentum_z": lambda fields: fields.eps_s},
+}
+
+
+def residuals_per_unit(residuals_of, scaling: str = "rooted"):
+    """``residuals_of`` with each residual r named in ``PER_UNIT_SIZES[scaling]`` replaced
+    by r :func:`held_ratio` (size), the size taken from the network's own fields at the
+    point, the other equations unchanged (``residual_scaling`` "rooted": the energy
+    residual per sqrt(theta_s); "unit": the energy residual per eps_s sqrt(theta_s) and
+    the momentum residuals per eps_s). Every residual, so the loss, keeps its value; the
+    loss's gradient in the network's fields is that of the balance per unit of the size,
+    the same equation wherever the size is positive.
+
+    Why: every term of the energy balance carries a power of Theta: the shear production
+    a sqrt(Theta), the dissipation b Theta^1.5 (a ~ mu_s's kinetic share times the shear
+    rate squared, b ~ eps_s^2 g0). So Theta = 0 is a root of the steady balance wherever
+    the flow is sheared, one a transient run never stays on (production outgrows
+    dissipation there), and where the layer holds few solids (b small) the root a / b lies
+    far off: the descent of r^2 = (a sqrt(Theta) - b Theta^1.5)^2 then leads down to the
+    cold root. From two probe heights (heights2, with the walls' no slip) the PINN's wall
+    layer goes that way right behind the inlet row: at z = 0.03 m its first column reads
+    production 3015 against conduction 943 and dissipation 70 (W m-3; the CFD 4192, 3043,
+    1307), theta_s 0.12 falling to 0.026 m2 s-2 by z = 0.05 m (the CFD 0.41, 0.38).
+    Divided by sqrt(Theta), the balance a - b Theta has the one root a / b, and its descent
+    leads there from below. A cold layer is inviscid, though, and an inviscid layer that
+    decelerates balances its momentum only when empty (eps_s rho u . grad u = 0 at eps_s =
+    0): with the energy alone rooted ("rooted") heights2's layer came out a little warmer
+    and emptier (README, "PINN methods"). Per unit of solids ("unit") the momentum
+    residual of a decelerating layer no longer vanishes as it empties, nor the energy
+    residual as it empties or cools. Held at each point's own value, the division changes
+    no weight (unlike :func:`energy_scaled`, which divides values and leaves the
+    direction). One more forward pass of the network a step, with its graph. Measured:
+    neither warms that layer (:data:`METHOD_VARIANTS`, rootres and unitres)."""
+    sizes = PER_UNIT_SIZES[scaling]
+
+    def per_unit(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError("per-unit residuals have no separate terms")
+        residuals = dict(residuals_of(model, points, scene))
+        fields = model(points)
+        for equation, size_of in sizes.items():
+            residuals[equation] = residuals[equation] * held_ratio(size_of(fields))
+        return residuals
+
+    return per_unit
 
 
 def causal_weight(z: torch.Tensor, squares: torch.Tensor, epsilon: float) -> torch.Tensor:
@@ -1510,6 +1585,8 @@ def train(
         residuals_of = locally_scaled(residuals_of, bands=preset.residual_bands)
     elif preset.residual_scaling in ENERGY_SIZES:
         residuals_of = energy_scaled(residuals_of, preset.residual_scaling)
+    elif preset.residual_scaling in PER_UNIT_SIZES:
+        residuals_of = residuals_per_unit(residuals_of, preset.residual_scaling)
     elif preset.residual_scaling != "global":
         raise ValueError(f"unknown residual scaling {preset.residual_scaling!r}")
     if preset.causal_epsilon:

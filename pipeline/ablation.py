@@ -450,6 +450,11 @@ GROUPS = {
                     "the energy residual over the network's own eps_s sqrt(theta_s) (`kineticres`), under "
                     "which a cold layer's shear production no longer vanishes, where no slip keeps the "
                     "wall layer sheared.",
+    "rootwalls": "As `kineticwalls` (heights2 on `pipe_coarse` over `fast+lbfgs64+soap+walls`, 9000 "
+                 "iterations, the pairs split; shown only): the residuals' values kept and their gradient "
+                 "that of the energy balance per sqrt(theta_s) (`rootres`), or per eps_s sqrt(theta_s) with "
+                 "the momentum balances per eps_s (`unitres`), so that a sheared layer's cold root and a "
+                 "decelerating layer's empty one no longer attract the descent.",
 }
 
 

@@ -625,6 +625,45 @@ def test_kinetic_residual_scaling_by_hand():
     assert torch.equal(scaled["momentum_x"], torch.tensor([1.0, 2.0]))
 
 
+def test_the_rooted_energy_gradient_leads_a_sheared_layer_away_from_the_cold_root():
+    """The energy balance of a sheared layer, production a sqrt(Theta) against
+    dissipation b Theta^1.5 (a = 1, b = 0.01: the root a / b = 100 far off, as where the
+    layer holds few solids). Below the root the descent of r^2 cools it (d r^2 / dTheta =
+    2 r (a / (2 sqrt Theta) - 1.5 b sqrt Theta) > 0 at Theta = 0.1), that of
+    (r held_ratio(sqrt Theta))^2 warms it (Theta d/dTheta (r / sqrt Theta)^2 = -2 b Theta (a - b Theta)
+    < 0), and the two squares have the same value."""
+    a, b = 1.0, 0.01
+    theta = torch.tensor([0.1, 1.0, 10.0, 200.0], dtype=torch.float64, requires_grad=True)
+    r = a * theta.sqrt() - b * theta ** 1.5
+    plain = torch.autograd.grad(r.pow(2).sum(), theta, retain_graph=True)[0]
+    rooted_square = (r * training.held_ratio(theta.sqrt())).pow(2)
+    assert torch.equal(rooted_square.detach(), r.detach().pow(2))
+    rooted = torch.autograd.grad(rooted_square.sum(), theta)[0]
+    t = theta.detach()
+    assert torch.allclose(rooted, -2 * b * t * (a - b * t), rtol=1e-12)
+    assert (plain[:3] > 0).all() and (rooted[:3] < 0).all()
+    assert rooted[3] > 0  # above the root both lead back down to it
+
+
+def test_per_unit_residuals_keep_every_value_and_change_the_training(monkeypatch):
+    """Through train(): the same residual values as the global scale (so the same loss
+    at the start), each scaling another trajectory; ``rootres`` and ``unitres`` name them."""
+    problem = small_problem()
+    model = small_model(BASE, problem).to(problem.collocation.dtype)
+    points = problem.collocation[:16]
+    residuals_of = training.RESIDUAL_FUNCTIONS["autograd"]
+    plain = residuals_of(model, points, SCENE)
+    for scaling in ("rooted", "unit"):
+        rooted = training.residuals_per_unit(residuals_of, scaling)(model, points, SCENE)
+        assert all(torch.equal(plain[name], rooted[name]) for name in plain)
+    base, _ = run(BASE, monkeypatch)
+    rooted = trains_otherwise(dataclasses.replace(BASE, name="rooted", residual_scaling="rooted"), monkeypatch,
+                              base)
+    trains_otherwise(dataclasses.replace(BASE, name="unit", residual_scaling="unit"), monkeypatch, base, rooted)
+    assert training.variant_preset("fast", ("rootres",)).residual_scaling == "rooted"
+    assert training.variant_preset("fast", ("unitres",)).residual_scaling == "unit"
+
+
 def test_energy_residual_scalings_change_the_training(monkeypatch):
     """Through train(): the temperature and the kinetic scalings each give another
     trajectory than the global scale and than each other, with finite losses; the method
