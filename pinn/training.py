@@ -965,8 +965,10 @@ def residuals_per_unit(residuals_of, scaling: str = "rooted"):
     residual of a decelerating layer no longer vanishes as it empties, nor the energy
     residual as it empties or cools. Held at each point's own value, the division changes
     no weight (unlike :func:`energy_scaled`, which divides values and leaves the
-    direction). One more forward pass of the network a step, with its graph. Measured:
-    neither warms that layer (:data:`METHOD_VARIANTS`, rootres and unitres)."""
+    direction). One more forward pass of the network a step, with its graph. The gradient
+    is no loss's own: the L-BFGS finish's line search weighs the plain loss's values
+    against it. Measured: neither warms that layer (:data:`METHOD_VARIANTS`, rootres and
+    unitres)."""
     sizes = PER_UNIT_SIZES[scaling]
 
     def per_unit(model, points, scene, *, terms: bool = False):
