@@ -909,16 +909,28 @@ def energy_scaled(residuals_of, size: str = "temperature"):
     kineticres)."""
     size_of = ENERGY_SIZES[size]
 
-    def scaled(model, points, scene, *, terms: bool = False):
-        if terms:
-            raise ValueError("energy-scaled residuals have no separate terms")
-        residuals = dict(residuals_of(model, points, scene))
+    def factors(model, points):
         with torch.no_grad():
-            weight = relative_weight(size_of(model(points)))
-        residuals["energy"] = residuals["energy"] * weight.sqrt()
+            return {"energy": relative_weight(size_of(model(points))).sqrt()}
+
+    return with_factors(residuals_of, factors, "energy-scaled")
+
+
+def with_factors(residuals_of, factors_of, kind: str):
+    """``residuals_of`` with each residual that ``factors_of(model, points)`` names
+    multiplied by its factor there, the others unchanged: the frame of
+    :func:`energy_scaled` and :func:`residuals_per_unit`. ``kind`` names them in the
+    error for ``terms=True``, which they cannot give."""
+
+    def factored(model, points, scene, *, terms: bool = False):
+        if terms:
+            raise ValueError(f"{kind} residuals have no separate terms")
+        residuals = dict(residuals_of(model, points, scene))
+        for equation, factor in factors_of(model, points).items():
+            residuals[equation] = residuals[equation] * factor
         return residuals
 
-    return scaled
+    return factored
 
 
 def held_ratio(size: torch.Tensor) -> torch.Tensor:
@@ -971,16 +983,11 @@ def residuals_per_unit(residuals_of, scaling: str = "rooted"):
     unitres)."""
     sizes = PER_UNIT_SIZES[scaling]
 
-    def per_unit(model, points, scene, *, terms: bool = False):
-        if terms:
-            raise ValueError("per-unit residuals have no separate terms")
-        residuals = dict(residuals_of(model, points, scene))
+    def factors(model, points):
         fields = model(points)
-        for equation, size_of in sizes.items():
-            residuals[equation] = residuals[equation] * held_ratio(size_of(fields))
-        return residuals
+        return {equation: held_ratio(size_of(fields)) for equation, size_of in sizes.items()}
 
-    return per_unit
+    return with_factors(residuals_of, factors, "per-unit")
 
 
 def causal_weight(z: torch.Tensor, squares: torch.Tensor, epsilon: float) -> torch.Tensor:
