@@ -465,6 +465,15 @@ SETTING_VARIANTS = {
     "warmup2000": {"data_warmup": 2000},
     # the L-BFGS finish three times as long (with lbfgs64; the Adam phase is shorter by as much)
     "lbfgs3000": {"polish_iterations": 3000},
+    # no L-BFGS finish (with lbfgs64 in the base: SOAP to the last step): for noisy probes,
+    # which a float64 finish on a fixed collocation set may fit below their noise.
+    # Measured, not kept (ablation_pipe.md, noisefinish: pipe, heights8 at 5 % noise over
+    # NOISY_RECIPE, 32000 iterations, the height split): raw held-out 0.0694 -> 0.0705
+    # (+2 %, z = 0.11325 m held out, seed 0; u_x and theta_s resolved worse, z +10.8 and
+    # +4.7) and 0.147 -> 0.147 (z = 0.42225 m, seed 2; above the noise 0.0958 -> 0.0870,
+    # u_z and eps_s resolved better, z -3.0 and -3.4, u_x worse, z +157), +1 % over both:
+    # mixed: the noisy runs' held-out error does not come from the finish.
+    "nofinish": {"polish_iterations": 0},
     # the data weight's sigmoid ending lower (paper: 0.7 -> 0.3), more weight on the
     # physics at the end: for noisy probes, which the data term would otherwise fit.
     # Measured, not kept (ablation_pipe_noise.md: heights8 at 5 % noise, seed 0, the

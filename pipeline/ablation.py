@@ -422,6 +422,10 @@ GROUPS = {
                   "recipe: whether the walls hold the wall layer between the rows, where the noisy "
                   "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
                   "0.20925 and 0.42225 m).",
+    "noisefinish": "As `noiselong` (32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m and "
+                   "0.42225 m held out), the noisy recipe without its L-BFGS finish (`nofinish`: SOAP to the "
+                   "last step): whether the float64 finish on a fixed collocation set fits the noisy probes "
+                   "below their noise.",
     "noiseweights": "As `noiselong` (32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m and "
                     "0.42225 m held out), each probe's misfit over its own noise variance (`noiseweights`, "
                     "generalised least squares for relative noise, the true field's expected misfit per term "

@@ -110,6 +110,18 @@ def test_settings_of_a_method_that_is_off_change_nothing(monkeypatch, idle):
     assert "weighting" not in result.state
 
 
+def test_no_finish_over_the_float64_finish_leaves_the_training_without_one(monkeypatch):
+    """``nofinish`` over ``lbfgs64``: SOAP or Adam to the last step, in float32, as if the
+    finish had never been named (its precision and resampling then idle)."""
+    problem = small_problem().to(torch.float32)
+    reference, _ = run(BASE, monkeypatch, problem=problem)
+    changes = {**training.METHOD_VARIANTS["lbfgs64"], **training.SETTING_VARIANTS["nofinish"]}
+    other, result = run(dataclasses.replace(BASE, name="nofinish", **changes), monkeypatch, problem=problem)
+    assert next(other.parameters()).dtype == torch.float32
+    assert same_weights(reference, other)
+    assert "polish_optimizer" not in result.state
+
+
 def test_the_paper_network_is_unchanged_when_the_options_are_off():
     """Default options: the SPEC section 4 outputs, computed here from the
     pre-activations by the formulas themselves, bit for bit; no extra buffers."""
