@@ -376,7 +376,9 @@ METHOD_VARIANTS = {
     # 5 % probe noise, over the noisy recipe on pipe (ablation_pipe.md, noisewalls: 32000
     # iterations, the height split, z = 0.11325 m held out, seed 0), where noisy probes
     # leave the wall layer slow between the rows, it hurt: 0.0694 -> 0.0796 (+15 %; z u_x
-    # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7). From four heights (heights4) over
+    # +8.3, u_z +1.5, eps_s +4.5, theta_s +3.7), and with z = 0.42225 m held out (seed 2,
+    # the split across the slow gap) it was mixed: above the noise 0.0958 -> 0.103 (+7 %;
+    # theta_s 0.087 -> 0.216, z +9.7, u_x better, z -230). From four heights (heights4) over
     # SPARSE_RECIPE on pipe (ablation_pipe.md, wallsfour: 32000 iterations, the height
     # split) it helped: z = 0.11325 m held out (seed 0) 0.337 -> 0.292 (-13 %; held-out u_z
     # 0.252 -> 0.048, eps_s 0.215 -> 0.416 and theta_s 0.629 -> 0.744 worse), z = 0.42225 m

@@ -417,7 +417,7 @@ GROUPS = {
                    "mirror-pairs split (`--split pairs`, seeds 0 and 1: no held-out probe's twin in the fit): each "
                    "probe averaged with its mirror twin before training (`mirrorprobes`), half the noise "
                    "variance of the data. Both rows alone on the machine at two torch threads.",
-    "noisewalls": "As `noiselong` (seed 0, 32000 iterations, the height split), the scene's wall "
+    "noisewalls": "As `noiselong` (seeds 0 and 2, 32000 iterations, the height split), the scene's wall "
                   "conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`) over the noisy "
                   "recipe: whether the walls hold the wall layer between the rows, where the noisy "
                   "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
