@@ -275,6 +275,10 @@ PRESETS["balanced"] = dataclasses.replace(PRESETS["fast"], name="balanced", loss
 #: (``pipeline.ablation``); registered as presets ``fast+<method>``.
 METHOD_VARIANTS = {
     "logtheta": {"temperature_output": "log"},
+    # Over RECIPE (thetares), pipe, heights8, 32000 iterations, the height split
+    # (ablation_pipe.md, gradlong): 0.0181 -> 0.0292 (+62 %, z = 0.11325 m held out, seed
+    # 0), 0.0131 -> 0.0157 (+20 %, z = 0.08175 m, seed 1); held-out theta_s better on both
+    # (0.023 -> 0.018, 0.027 -> 0.0096), u_z 2.7-5x worse on both. Not kept.
     "gradnorm": {"loss_balance": "gradient_norm"},
     # judged by the mirror-pairs split (--split pairs; the points split favours it), over
     # the budgets' recipes, pipe_coarse, 9000 iterations: noise-free split 0 0.0159 ->

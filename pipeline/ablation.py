@@ -422,6 +422,11 @@ GROUPS = {
                   "recipe: whether the walls hold the wall layer between the rows, where the noisy "
                   "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
                   "0.20925 and 0.42225 m).",
+    "gradlong": "As `lengthlong` (heights8 over the noise-free recipe `fast+lbfgs64+soap+thetares`, 32000 "
+                "iterations, the height split), the losses balanced by their gradient norms (`gradnorm`), "
+                "measured before only over `fast` and `fast+lbfgs64` on `pipe_coarse` and, without "
+                "`thetares`, seen to collapse theta_s on `pipe`: whether the energy residual over the "
+                "network's own temperature keeps the balance from it.",
     "noisefinish": "As `noiselong` (32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m and "
                    "0.42225 m held out), the noisy recipe without its L-BFGS finish (`nofinish`: SOAP to the "
                    "last step): whether the float64 finish on a fixed collocation set fits the noisy probes "
