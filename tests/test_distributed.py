@@ -3,6 +3,7 @@ scores as the sequential run, and a worker killed mid-task leaves no half file w
 rerun finishes only what is missing."""
 
 import json
+import logging
 import time
 
 import numpy as np
@@ -32,8 +33,19 @@ def forked_workers(monkeypatch):
         "test", "fast", iterations=12, checkpoint_every=6, monitor_seconds=1e9, log_every=6))
     monkeypatch.setitem(training.BUDGETS, "slow_test", training.Budget(
         "slow_test", "fast", iterations=1500, checkpoint_every=20, monitor_seconds=1e9, log_every=20))
-    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
-        yield
+    # A child forked while a thread here writes a log record to a stream inherits that
+    # stream's lock held and waits on it forever at its own first record ("Start worker
+    # at" into pytest's log-file handler, seen hanging a CI run for 15 min under load).
+    # With records below ERROR dropped everywhere, neither this process nor its children
+    # write any (a logger's own level, which dask's nanny sets in each child, cannot
+    # undo it).
+    disabled = logging.root.manager.disable
+    logging.disable(logging.WARNING)
+    try:
+        with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+            yield
+    finally:
+        logging.disable(disabled)
 
 
 def _scores(root):
