@@ -177,28 +177,50 @@ def l2_figures(scores: dict, title: str, full_path: Path, heights_path: Path) ->
     _save(figure, heights_path)
 
 
-def residual_map_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], region: np.ndarray,
-                        figures: dict, title: str, path: Path) -> None:
-    """``pipeline check --residual --plot``: |residual| of each equation over the RMS
-    of its largest term in the developed region (log scale, 1e-4 to 1), the developed
-    region (``region``, a mask) outlined, its RMS figures in each panel's title."""
+def _log_maps(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], titles: dict[str, str], decorate,
+              colour_label: str, title: str, path: Path) -> None:
+    """One panel per map on the grid, |values| on a log scale from 1e-4 to 1; each
+    panel's title from ``titles``, ``decorate(ax)`` drawing what it marks."""
     figure, axes = plt.subplots(1, len(maps), figsize=(2.6 * len(maps), 7.2), sharey=True,
                                 constrained_layout=True)
     norm = LogNorm(vmin=1e-4, vmax=1.0)
-    for ax, (equation, values) in zip(np.atleast_1d(axes), maps.items()):
+    for ax, (name, values) in zip(np.atleast_1d(axes), maps.items()):
         mesh = ax.pcolormesh(x, z, np.maximum(np.abs(values), 1e-12), norm=norm, cmap="magma",
                              shading="nearest")
-        ax.contour(x, z, region.astype(float), levels=[0.5], colors="c", linestyles="--", linewidths=0.8)
-        ax.set_title(f"{equation}\ndeveloped {figures['developed'][equation]:.3g}, "
-                     f"whole {figures['whole'][equation]:.3g}", fontsize=9)
+        decorate(ax)
+        ax.set_title(titles[name], fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_xticks(cell_faces(x))              # the two walls
         ax.tick_params(axis="x", labelsize=8)
         ax.set_aspect("equal")
     np.atleast_1d(axes)[0].set_ylabel("z (m)")
-    figure.colorbar(mesh, ax=axes, shrink=0.6, label="|residual| / RMS of the largest term (developed)")
+    figure.colorbar(mesh, ax=axes, shrink=0.6, label=colour_label)
     figure.suptitle(title, fontsize=10)
     _save(figure, path)
+
+
+def residual_map_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], region: np.ndarray,
+                        figures: dict, title: str, path: Path) -> None:
+    """``pipeline check --residual --plot``: |residual| of each equation over the RMS
+    of its largest term in the developed region (log scale, 1e-4 to 1), the developed
+    region (``region``, a mask) outlined, its RMS figures in each panel's title."""
+    def outline(ax):
+        ax.contour(x, z, region.astype(float), levels=[0.5], colors="c", linestyles="--", linewidths=0.8)
+
+    titles = {equation: f"{equation}\ndeveloped {figures['developed'][equation]:.3g}, "
+                        f"whole {figures['whole'][equation]:.3g}" for equation in maps}
+    _log_maps(x, z, maps, titles, outline, "|residual| / RMS of the largest term (developed)", title, path)
+
+
+def seed_spread_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], figures: dict[str, float],
+                       probes: xr.Dataset, seeds: int, title: str, path: Path) -> None:
+    """Where the seeds' reconstructions part (:func:`pipeline.score.seed_disagreement`):
+    per cell, the standard deviation over the seeds over the RMS of their mean (log
+    scale, 1e-4 to 1), the probes drawn, each field's RMS figure in its panel's title.
+    Read from the reconstructions alone; agreement is no proof of being right."""
+    titles = {name: f"{name}\nRMS {figures[name]:.3g}" for name in maps}
+    _log_maps(x, z, maps, titles, lambda ax: _draw_probes(ax, probes),
+              f"standard deviation over {seeds} seeds / RMS of their mean", title, path)
 
 
 def _encoded_children(group, named: bool) -> dict:
@@ -320,8 +342,11 @@ def history_figure(model_path: Path, title: str, path: Path) -> str:
 
 
 def make_figures(*, reference: xr.Dataset, reconstruction: xr.Dataset, probes: xr.Dataset, scores: dict,
-                 model_path: Path, out_dir: Path, material: Material, title: str) -> list[str]:
-    """Every figure of one run into ``out_dir``; returns the file names written."""
+                 model_path: Path, out_dir: Path, material: Material, title: str,
+                 seed_maps: dict[str, np.ndarray] | None = None) -> list[str]:
+    """Every figure of one run into ``out_dir``; returns the file names written.
+    ``seed_maps``: a seed-0 run's per-cell disagreement with the seeds beside it
+    (:func:`pipeline.score.seed_disagreement`), drawn as ``seed_spread.png``."""
     out_dir = Path(out_dir)
     names = []
     for name in CONTOURED:
@@ -331,4 +356,11 @@ def make_figures(*, reference: xr.Dataset, reconstruction: xr.Dataset, probes: x
     l2_figures(scores, title, out_dir / "l2_full_field.png", out_dir / "l2_heights.png")
     history_figure(model_path, title, out_dir / "training_history.png")
     names += ["profiles.png", "l2_full_field.png", "l2_heights.png", "training_history.png"]
+    if seed_maps:
+        seeds = scores["seeds"]
+        count = len(seeds["seeds"])
+        seed_spread_figure(reconstruction[io.X].values, reconstruction[io.Z].values, seed_maps,
+                           seeds["disagreement"], probes, count,
+                           f"{title}: where {count} seeds' reconstructions part", out_dir / "seed_spread.png")
+        names.append("seed_spread.png")
     return names

@@ -17,7 +17,7 @@ from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 7
+REPORT_VERSION = 8
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -34,6 +34,8 @@ FIGURE_CAPTIONS = (
     ("l2_full_field.png", "Full-field L2 relative errors"),
     ("l2_heights.png", "L2 relative errors at the analysis heights"),
     ("training_history.png", "Training history: loss terms, w_data, full-field L2 against wall time"),
+    ("seed_spread.png", "Where the seeds' reconstructions part: their standard deviation over the RMS of their mean, "
+                        "from the reconstructions alone"),
 )
 
 
@@ -218,6 +220,14 @@ def score_tables(probes: str, scores: dict, noise: bool = False) -> list[str]:
         lines += ["", f"Seeds {', '.join(str(seed) for seed in seeds['seeds'])}: each seed draws "
                   + ", ".join(drawn[:-1]) + f" and {drawn[-1]}"
                   + ("" if probes == "random640" else "; the probe points are the same for every seed") + "."]
+        apart = seeds.get("disagreement")
+        if apart:
+            lines += ["", "How far apart the seeds' reconstructions lie, from the reconstructions alone (no "
+                      "reference field enters it; RMS over the cells of the seeds' standard deviation, over the "
+                      "RMS of their mean): " + ", ".join(f"`{name}` {_number(value)}" for name, value in apart.items())
+                      + ". Where the seeds part, the probes and the equations leave the field open (the "
+                      "seed-spread figure below); where they agree the field can still be wrong, by a bias every "
+                      "seed shares."]
     paper_heights = PAPER_HEIGHTS.get(probes, {})
     heights = list(scores["heights"])
     lines += ["", "At the analysis heights (never supervised; paper's range over the four heights):", "",

@@ -75,6 +75,31 @@ def seed_spread(members: dict[int, dict]) -> dict:
     return {"seeds": seeds, "full_field": full, "time_to_paper_s": reached}
 
 
+#: The fields whose disagreement across seeds a seed-0 run records (seed_disagreement).
+DISAGREEING = ("u_x", "u_z", "eps_s", "theta_s")
+
+
+def seed_disagreement(fields: list[dict[str, np.ndarray]]) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """How far apart several seeds' reconstructions of one case lie, read from the
+    reconstructions alone (no reference): for each of :data:`DISAGREEING`, the standard
+    deviation over the seeds in each cell (ddof 1) over the RMS of the seeds' mean field.
+    Returns (its RMS over the cells, for ``scores.json``; the per-cell maps, for the
+    figure). Where the seeds part, the probes and the equations leave the field open;
+    agreement proves nothing (a bias every seed shares does not show). ``fields``: one
+    {name: values} per seed, at least two, on one grid."""
+    if len(fields) < 2:
+        raise ValueError(f"seed disagreement needs at least two seeds' fields, got {len(fields)}")
+    figures, maps = {}, {}
+    for name in DISAGREEING:
+        stack = np.stack([np.asarray(member[name], dtype=np.float64) for member in fields])
+        scale = float(np.sqrt(np.mean(np.mean(stack, axis=0) ** 2)))
+        if not scale > 0.0:
+            continue  # a field that is zero everywhere has no relative spread
+        maps[name] = np.std(stack, axis=0, ddof=1) / scale
+        figures[name] = float(np.sqrt(np.mean(maps[name] ** 2)))
+    return figures, maps
+
+
 def l2_relative_error(predicted, reference) -> float:
     """sqrt(mean((y_hat - y)^2)) / sqrt(mean(y^2)) (paper eq. 32, SPEC section 5)."""
     predicted = np.asarray(predicted, dtype=np.float64)

@@ -40,7 +40,7 @@ from pipeline import io
 #: Key written into every output this module makes, and read back to decide skipping.
 KEY = "inputs_sha256"
 #: Bumped when pipeline/figures.py changes what it draws, so old figures are redrawn.
-FIGURES_VERSION = 2
+FIGURES_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -455,10 +455,29 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
 
 def _score_key(case: Case, siblings: dict[int, Case]) -> str:
     # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record;
-    # layout 3: and, for a seed-0 run with other seeds beside it, their spread
-    return io.settings_sha256(stage="score", layout=3, reference=io.file_sha256(case.reference_path),
+    # layout 3: and, for a seed-0 run with other seeds beside it, their spread;
+    # layout 4: and how far apart their reconstructions lie (seed_disagreement)
+    return io.settings_sha256(stage="score", layout=4, reference=io.file_sha256(case.reference_path),
                               reconstruction=io.file_sha256(case.reconstruction_path),
-                              seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()})
+                              seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()},
+                              fields={seed: io.file_sha256(member.reconstruction_path)
+                                      for seed, member in siblings.items() if member.reconstruction_path.is_file()})
+
+
+def seed_fields(case: Case, siblings: dict[int, Case]) -> list[dict] | None:
+    """The reconstructions of a seed-0 run and of the seeds beside it, {name: values}
+    each, for :func:`pipeline.score.seed_disagreement`; None without other seeds, or
+    where one of them keeps no ``reconstruction.nc`` (a noisy study run on a clone)."""
+    from pipeline.score import DISAGREEING
+
+    members = [case, *siblings.values()]
+    if not siblings or not all(member.reconstruction_path.is_file() for member in members):
+        return None
+    fields = []
+    for member in members:
+        dataset = io.read_field(member.reconstruction_path)
+        fields.append({name: dataset[name].values for name in DISAGREEING})
+    return fields
 
 
 def is_scored(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0) -> bool:
@@ -476,7 +495,7 @@ def is_scored(case: Case, budget: str = "default", device: str = "cpu", seed: in
 def stage_score(case: Case) -> bool:
     """``scores.json`` (SPEC sections 5 and 7)."""
     from pipeline.figures import read_history
-    from pipeline.score import score, seed_spread, time_to_paper
+    from pipeline.score import score, seed_disagreement, seed_spread, time_to_paper
 
     _require(case.reference_path, "cfd")
     _require(case.reconstruction_path, "train")
@@ -500,12 +519,26 @@ def stage_score(case: Case) -> bool:
     if siblings:
         scores["seeds"] = seed_spread({0: scores, **{seed: json.loads(member.scores_path.read_text())
                                                      for seed, member in siblings.items()}})
+        fields = seed_fields(case, siblings)
+        if fields is not None:
+            scores["seeds"]["disagreement"] = seed_disagreement(fields)[0]
     scores.update({"scene": case.scene.name, "probes": case.probes, KEY: key})
     io.write_bytes_atomic((json.dumps(scores, indent=2) + "\n").encode(), case.scores_path)
     full = scores["full_field"]
     say(f"score     wrote        {case.scores_path} (full field L2: u_z {full['u_z']:.3g}, "
         f"eps_s {full['eps_s']:.3g}, theta_s {full['theta_s']:.3g})")
     return True
+
+
+def seed_maps(case: Case) -> dict | None:
+    """The per-cell disagreement of a seed-0 run with the seeds beside it, for its
+    figures; None where its scores record none (:func:`stage_score`)."""
+    from pipeline.score import seed_disagreement
+
+    if "disagreement" not in (json.loads(case.scores_path.read_text()).get("seeds") or {}):
+        return None
+    fields = seed_fields(case, seed_siblings(case))
+    return None if fields is None else seed_disagreement(fields)[1]
 
 
 def figures_key(case: Case) -> str:
@@ -539,6 +572,7 @@ def stage_figures(case: Case) -> bool:
         out_dir=case.figures_dir,
         material=case.scene.material,
         title=f"{case.name}, {case.probes}",
+        seed_maps=seed_maps(case),
     )
     manifest = {KEY: key, "figures": names, "wall_s": time.perf_counter() - started}
     io.write_bytes_atomic((json.dumps(manifest, indent=2) + "\n").encode(), manifest_path)

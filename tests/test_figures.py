@@ -49,6 +49,24 @@ def test_every_figure_is_a_png(tmp_path, run):
     assert not list(tmp_path.glob(".*"))
 
 
+def test_a_seed_zero_run_with_seeds_beside_it_draws_where_they_part(tmp_path, run):
+    """With the seeds' per-cell disagreement (pipeline.score.seed_disagreement of three
+    perturbed copies), make_figures adds seed_spread.png to the paper's set."""
+    from pipeline.score import DISAGREEING, seed_disagreement
+
+    reference, reconstruction, probes, scores, model = run
+    fields = [{name: perturbed(reference, seed=seed)[name].values for name in DISAGREEING} for seed in (1, 2, 3)]
+    apart, maps = seed_disagreement(fields)
+    assert all(0.01 < value < 0.05 for value in apart.values())   # 2 % noise: about 0.02
+    scores = {**scores, "seeds": {"seeds": [0, 1, 2], "disagreement": apart}}
+    names = figures.make_figures(reference=reference, reconstruction=reconstruction, probes=probes,
+                                 scores=scores, model_path=model, out_dir=tmp_path, material=SCENE.material,
+                                 title="test", seed_maps=maps)
+    assert names[-1] == "seed_spread.png"
+    data = (tmp_path / "seed_spread.png").read_bytes()
+    assert data.startswith(PNG) and len(data) > 10_000
+
+
 def test_history_is_read_from_model_h5(run):
     history = figures.read_history(run[4])
     assert set(history) == {"iteration", "wall_s", "loss_total", "w_data", "l2_u_z"}
@@ -78,6 +96,9 @@ def test_the_report_sets_the_scores_beside_the_papers(tmp_path, monkeypatch, cap
     assert "| `theta_s` |" in text and "3.70e-02" in text and "2.40e-02" in text
     assert "6.9e-03 .. 4.5e-03" in text and "1.2e-01 .. 6.0e-02" in text
     for name, _ in report.FIGURE_CAPTIONS:
+        if name == "seed_spread.png":   # one seed: nothing to part
+            assert "seed_spread" not in text and not (out / "pipe_tiny" / "heights8" / "figures" / name).exists()
+            continue
         assert f"(heights8/figures/{name})" in text
         assert (out / "pipe_tiny" / "heights8" / "figures" / name).is_file()
     assert "budget | `default` on cpu" in text and "logical cores" in text

@@ -111,3 +111,29 @@ def test_time_to_paper_is_null_without_a_paper_figure_or_a_record():
     history = {"u_z": np.array([1e-9]), "eps_s": np.array([1e-9]), "theta_s": np.array([1e-9])}
     assert time_to_paper(wall, history, "heights4") == {"u_z": None, "eps_s": None, "theta_s": None}
     assert time_to_paper(None, {}, "heights8") == {"u_z": None, "eps_s": None, "theta_s": None}
+
+
+def test_seed_disagreement_is_the_seeds_spread_over_their_mean_worked_by_hand():
+    """Three seeds at 1.1, 0.9 and 1.0 times one u_z field: in every cell the standard
+    deviation (ddof 1) is 0.1 of the mean, so the RMS over the cells is 0.1 exactly;
+    theta_s at 2.05, 1.95, 2: 0.05 / 2; two seeds at 2 +- 0.05 everywhere:
+    sqrt(2 * 0.05^2 / 1) / 2 = 0.0353553; seeds that agree read 0; a field zero in
+    every seed has no relative spread and is left out."""
+    from pipeline.score import seed_disagreement
+
+    rng = np.random.default_rng(3)
+    shape = (7, 5)
+    u_z, eps_s = rng.uniform(0.5, 2.0, shape), rng.uniform(0.1, 0.5, shape)
+    ones = np.full(shape, 2.0)
+    fields = [{"u_x": np.zeros(shape), "u_z": factor * u_z, "eps_s": eps_s, "theta_s": ones + shift}
+              for factor, shift in ((1.1, 0.05), (0.9, -0.05), (1.0, 0.0))]
+    figures, maps = seed_disagreement(fields)
+    assert set(figures) == set(maps) == {"u_z", "eps_s", "theta_s"}
+    assert figures["u_z"] == pytest.approx(0.1, rel=1e-12)
+    np.testing.assert_allclose(maps["u_z"], 0.1 * u_z / np.sqrt(np.mean(u_z ** 2)), rtol=1e-12)
+    assert figures["eps_s"] < 1e-14   # zero but for the rounding of the mean
+    assert figures["theta_s"] == pytest.approx(0.05 / 2.0, rel=1e-12)   # 2 +- 0.05 and 2: std 0.05
+    two, _ = seed_disagreement(fields[:1] + [{**fields[0], "theta_s": ones - 0.05}])
+    assert two["theta_s"] == pytest.approx(0.0353553, rel=2e-6)
+    with pytest.raises(ValueError, match="at least two"):
+        seed_disagreement(fields[:1])

@@ -140,6 +140,41 @@ def test_seed_zero_scores_carry_the_other_seeds_spread_and_the_report_shows_it(t
     assert code == 0 and "nothing to do" in text
 
 
+def test_seed_zero_scores_how_far_apart_the_seeds_reconstructions_lie(tmp_path, fakes, monkeypatch, capsys):
+    """Seeds whose u_z is 1.1 and 0.9 times seed 0's (the fake trainings are otherwise
+    the same field): seed 0's scores record a u_z disagreement of 0.1 (the standard
+    deviation over the three is 0.1 of their mean in every cell) and none elsewhere, its
+    figures get the per-cell maps, and the report says it; a changed reconstruction of
+    another seed scores seed 0 again."""
+    drawn = {}
+
+    def make(*, out_dir, seed_maps=None, **_):
+        drawn["maps"] = seed_maps
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "profiles.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+        return ["profiles.png"]
+
+    monkeypatch.setattr(figures, "make_figures", make)
+    out = ["--out", str(tmp_path / "results")]
+    for seed in (0, 1, 2):
+        assert main(["run", "all", *TINY, *out, "--seed", str(seed)]) == 0
+    run = tmp_path / "results" / "pipe_tiny"
+    apart = json.loads((run / "heights8" / "scores.json").read_text())["seeds"]["disagreement"]
+    assert max(apart.values()) < 1e-12 and drawn["maps"] is not None    # three equal fields
+    for name, factor in (("heights8_seed1", 1.1), ("heights8_seed2", 0.9)):
+        path = run / name / "reconstruction.nc"
+        field = io.read_field(path).load()
+        field["u_z"] = field["u_z"] * factor
+        io.write_atomic(field, path)
+    assert main(["run", "all", *TINY, *out]) == 0
+    apart = json.loads((run / "heights8" / "scores.json").read_text())["seeds"]["disagreement"]
+    assert apart["u_z"] == pytest.approx(0.1, rel=1e-9)
+    assert all(value < 1e-12 for name, value in apart.items() if name != "u_z")
+    assert float(np.sqrt(np.mean(drawn["maps"]["u_z"] ** 2))) == pytest.approx(0.1, rel=1e-9)
+    assert "How far apart the seeds' reconstructions lie" in (run / "report.md").read_text()
+    assert "disagreement" not in json.loads((run / "heights8_seed1" / "scores.json").read_text()).get("seeds", {})
+
+
 def test_a_seed_run_after_seed_zero_brings_the_recorded_spread_up_to_date(tmp_path, fakes, fast_figures,
                                                                           capsys):
     """Seeds run after (or beside) seed 0: each new score of seed N rescores seed 0, so
