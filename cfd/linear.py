@@ -140,8 +140,7 @@ class DirectBackend:
         factors = self._factors.get(name)
         if factors is not None:
             # dtype given: without it LinearOperator probes the dtype by one extra
-            # triangular solve of a zero vector (on pipe's first 0.4 s, 3488 of the
-            # 39442 triangular solves, which took 64 % of the run)
+            # triangular solve of a zero vector, a tenth of all solves (docs/cfd.md)
             preconditioner = sparse_linalg.LinearOperator(matrix.shape, matvec=factors.solve, dtype=np.float64)
             solution, info = sparse_linalg.bicgstab(matrix, rhs, x0=guess.ravel(), rtol=self.tolerance,
                                                     atol=0.0, maxiter=REUSE_ITERATIONS, M=preconditioner)

@@ -124,11 +124,8 @@ class SolverSettings:
     it converge in 3 sweeps there. Only scenes that measured the need set it.
     ``linear_tolerance`` the relative residual to which the direct backend takes each
     linear solve that reuses earlier LU factors (:data:`cfd.linear.REUSE_TOLERANCE`
-    by default; the FiPy backend solves by LU). Measured on ``pipe_coarse`` (idle,
-    one core): 1e-6 for every equation takes 40 % less CPU time (107 s against 180
-    s; 516 steps against 503) and moves the fields by at most 1e-4 of their RMS
-    (u_x; eps_s 2e-5), under the sweep tolerance, with the mass balance at 3.6e-7. No
-    scene sets it yet: the committed ``pipe.nc`` and every score rest on 1e-12.
+    by default; the FiPy backend solves by LU); 1e-6 moves the fields far less than
+    the sweep tolerance and saves about 40 % of the time (docs/cfd.md#linear-tolerance).
     ``correction`` the coefficient d = V / a of the solids-fraction correction (and
     of the velocity shift that follows it), :data:`CORRECTIONS`: "simple" takes the
     whole momentum diagonal a_P, "simplec" subtracts the neighbours' viscous sum a_nb

@@ -25,14 +25,8 @@ the pre-activations are clamped so that ``0 < eps_s < eps_max`` and ``theta_s > 
 hold in float32 and float64 for any input, and the closures' derivatives stay finite.
 Inside the clamp range (|a_2| <= 15, a_3 >= -30) the functions are exactly the paper's.
 
-Options, each off by default (the paper's network, bit for bit):
+One option, off by default (the paper's network, bit for bit):
 
-* ``temperature="log"``: ``theta_s = exp(a + b a_3)`` instead of softplus, with ``a`` and
-  ``b`` the mean and standard deviation of ln theta_s over the training probes
-  (:meth:`GranularPINN.set_log_temperature_statistics`; buffers, so they travel with
-  the weights). theta_s spans three decades in the pipe (3e-4 to 0.3 m2 s-2); in the
-  log form a unit of the raw output is one standard deviation of ln theta_s
-  everywhere, where softplus's slope is theta_s itself in the cold core.
 * ``mirror=True``: exact symmetry about the channel axis x = 0. The network ``N`` is
   evaluated at (x, z) and (-x, z) and the pre-activations combined as
   ``a_0 = (N_0(x) - N_0(-x)) / 2`` (u_x odd) and ``a_k = (N_k(x) + N_k(-x)) / 2``
@@ -45,18 +39,6 @@ Options, each off by default (the paper's network, bit for bit):
   |x| would put a kink in every derivative. The folded input spans [-1, 1] like the
   others, and is stretched twofold at the walls (d/ds_x = 4 s_x), where the fields'
   layers are, and flat at the axis (d/ds_x = 0), which the network so sees coarsest.
-* ``fourier_features=m`` (``fourier_sigma``): the first layer sees
-  ``[s, sin(B s), cos(B s)]`` instead of ``s``, with ``B`` an (m, 2) matrix of
-  N(0, sigma^2) entries drawn once at initialisation (a buffer; Tancik et al. 2020,
-  Wang, Wang & Perdikaris 2021). The raw inputs are kept, and sigma about 1 on inputs in
-  [-1, 1] gives features of one or two waves across the domain: a low-frequency basis
-  that the granular fields' wall layers can use, not the high-frequency one that would
-  alias between collocation points.
-* ``weight_factorisation=True``: random weight factorisation (Wang, Wang, Seidman &
-  Perdikaris 2022), each layer's weights ``W = diag(exp(s)) V`` with ``s`` trained
-  beside ``V``; ``s`` is drawn from N(``RWF_MEAN``, ``RWF_STD``^2) and ``V = W0 / exp(s)``
-  from the Xavier ``W0``, so the initial network is the unfactorised one (to rounding).
-
 The same :meth:`GranularPINN.forward` serves plain tensors (values only) and
 :class:`pinn.jets.Jet` inputs (values and derivatives up to second order).
 """
@@ -79,14 +61,6 @@ FRACTION_OUTPUT_BIAS = -0.1
 FRACTION_PREACTIVATION_LIMIT = 15.0
 #: softplus(-30) ~ 9.4e-14 m2 s-2: positive, and theta^-1/2 stays far from overflow.
 TEMPERATURE_PREACTIVATION_FLOOR = -30.0
-#: Random weight factorisation: mean and standard deviation of the initial log-scales s.
-RWF_MEAN = 1.0
-RWF_STD = 0.1
-#: Bounds on ln theta_s in the log-temperature output: exp(-30) ~ 9.4e-14 m2 s-2 (as the
-#: softplus floor) and exp(5) ~ 148 m2 s-2, hundreds of times any granular temperature
-#: of these scenes, so that an early wild output cannot overflow the closures.
-LOG_TEMPERATURE_BOUNDS = (-30.0, 5.0)
-TEMPERATURE_OUTPUTS = ("softplus", "log")
 #: How ``mirror`` makes the network symmetric: the average of two passes, or one pass
 #: of the folded input (module docstring).
 MIRROR_FORMS = ("average", "even")
@@ -110,11 +84,6 @@ def bounded_fraction_preactivation(a):
     return jets.clip(a, -FRACTION_PREACTIVATION_LIMIT, FRACTION_PREACTIVATION_LIMIT)
 
 
-def log_temperature_exponent(a):
-    """Clamp ln theta_s into :data:`LOG_TEMPERATURE_BOUNDS` (the clamp's gradient is zero)."""
-    return jets.clip(a, *LOG_TEMPERATURE_BOUNDS)
-
-
 def temperature_preactivation_floor(a):
     """Clamp the theta_s pre-activation from below at -30, because softplus underflows to
     exactly 0 below about -88 in float32 and theta_s^(-1/2) in the closures' derivatives
@@ -133,41 +102,19 @@ class GranularPINN(nn.Module):
         hidden_layers: int = HIDDEN_LAYERS,
         hidden_width: int = HIDDEN_WIDTH,
         generator: torch.Generator | None = None,
-        temperature: str = "softplus",
         mirror: bool = False,
         mirror_form: str = "average",
-        fourier_features: int = 0,
-        fourier_sigma: float = 1.0,
-        weight_factorisation: bool = False,
     ):
         super().__init__()
-        if temperature not in TEMPERATURE_OUTPUTS:
-            raise ValueError(f"temperature output {temperature!r}: expected one of {TEMPERATURE_OUTPUTS}")
         self.eps_max = float(eps_max)
-        self.temperature = temperature
         self.mirror = bool(mirror)
         if mirror_form not in MIRROR_FORMS:
             raise ValueError(f"mirror form {mirror_form!r}: expected one of {MIRROR_FORMS}")
         self.mirror_form = mirror_form
-        if fourier_features < 0 or not fourier_sigma > 0.0:
-            raise ValueError(f"Fourier features: count {fourier_features} must be >= 0 and sigma "
-                             f"{fourier_sigma} > 0")
-        self.fourier_features = int(fourier_features)
-        self.fourier_sigma = float(fourier_sigma)
-        self.weight_factorisation = bool(weight_factorisation)
         self.register_buffer("input_scale", torch.tensor([2.0 / width, 2.0 / height]))
         self.register_buffer("input_offset", torch.tensor([0.0, -1.0]))
-        if temperature == "log":
-            # registered only in the log form, so that the paper's state_dict is unchanged
-            self.register_buffer("log_theta_mean", torch.tensor(0.0))
-            self.register_buffer("log_theta_std", torch.tensor(1.0))
-        sizes = [2 + 2 * self.fourier_features] + [hidden_width] * hidden_layers + [4]
+        sizes = [2] + [hidden_width] * hidden_layers + [4]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
-        # registered only when on, so that the paper's state_dict is unchanged
-        if self.fourier_features:
-            self.register_buffer("fourier_matrix", torch.zeros(self.fourier_features, 2))
-        if self.weight_factorisation:
-            self.log_scales = nn.ParameterList(nn.Parameter(torch.zeros(size)) for size in sizes[1:])
         self.reset_parameters(generator)
 
     @classmethod
@@ -176,9 +123,7 @@ class GranularPINN(nn.Module):
                    generator=generator, **kwargs)
 
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
-        """Xavier-normal weights, zero biases, -0.1 on the eps_s output bias; then, when
-        on, the Fourier matrix and the factorisation's log-scales (drawn after the
-        weights, so that the weights are the same draw as without them)."""
+        """Xavier-normal weights, zero biases, -0.1 on the eps_s output bias."""
         with torch.no_grad():
             for layer in self.layers:
                 fan_in, fan_out = layer.in_features, layer.out_features
@@ -186,24 +131,6 @@ class GranularPINN(nn.Module):
                 layer.weight.copy_(torch.randn(layer.weight.shape, generator=generator) * std)
                 layer.bias.zero_()
             self.layers[-1].bias[2] = FRACTION_OUTPUT_BIAS
-            if self.fourier_features:
-                self.fourier_matrix.copy_(torch.randn(self.fourier_matrix.shape, generator=generator)
-                                          * self.fourier_sigma)
-            if self.weight_factorisation:
-                for layer, log_scale in zip(self.layers, self.log_scales):
-                    log_scale.copy_(RWF_MEAN + RWF_STD * torch.randn(log_scale.shape, generator=generator))
-                    layer.weight.div_(torch.exp(log_scale)[:, None])
-
-    def set_log_temperature_statistics(self, theta_s: torch.Tensor) -> None:
-        """a, b of the log-temperature output from probe temperatures ``theta_s`` (m2 s-2):
-        the mean and the standard deviation (population, floored at 1e-3 so that a
-        single probe or a uniform field still gives a usable scale) of ln theta_s."""
-        if self.temperature != "log":
-            raise ValueError("log-temperature statistics belong to a network with temperature='log'")
-        logs = torch.log(torch.as_tensor(theta_s, dtype=torch.float64).clamp(min=1e-30))
-        with torch.no_grad():
-            self.log_theta_mean.fill_(float(logs.mean()))
-            self.log_theta_std.fill_(max(float(logs.std(unbiased=False)), 1e-3))
 
     def preactivations(self, points):
         """Output-layer pre-activations ``a`` at ``points`` ((N, 2) in m, or a coordinate jet);
@@ -240,30 +167,16 @@ class GranularPINN(nn.Module):
         parity = torch.tensor(MIRROR_PARITY, dtype=flip.dtype, device=flip.device)
         return (a[:count] + a[count:] * parity) * 0.5
 
-    def _weights(self):
-        """Each layer's effective weight matrix (``diag(exp(s)) V`` when factorised)."""
-        if not self.weight_factorisation:
-            return [layer.weight for layer in self.layers]
-        return [layer.weight * torch.exp(log_scale)[:, None] for layer, log_scale in zip(self.layers, self.log_scales)]
-
     def _network(self, hidden):
         """The MLP on scaled inputs (tensor or jet)."""
-        if self.fourier_features:
-            phase = jets.linear(hidden, self.fourier_matrix.to(jets.value(hidden).dtype), None)
-            hidden = jets.concatenate([hidden, jets.sin(phase), jets.cos(phase)])
-        weights = self._weights()
-        for layer, weight in zip(self.layers[:-1], weights[:-1]):
-            hidden = jets.tanh(jets.linear(hidden, weight, layer.bias))
-        return jets.linear(hidden, weights[-1], self.layers[-1].bias)
+        for layer in self.layers[:-1]:
+            hidden = jets.tanh(jets.linear(hidden, layer.weight, layer.bias))
+        return jets.linear(hidden, self.layers[-1].weight, self.layers[-1].bias)
 
     def activate(self, a) -> Fields:
         """Output activations of SPEC section 4 on pre-activations ``a`` (..., 4)."""
         eps_s = self.eps_max * jets.sigmoid(bounded_fraction_preactivation(a[..., 2]))
-        if self.temperature == "log":
-            exponent = a[..., 3] * self.log_theta_std + self.log_theta_mean
-            theta_s = jets.exp(log_temperature_exponent(exponent))
-        else:
-            theta_s = jets.softplus(temperature_preactivation_floor(a[..., 3]))
+        theta_s = jets.softplus(temperature_preactivation_floor(a[..., 3]))
         return Fields(a[..., 0], a[..., 1], eps_s, theta_s)
 
     def forward(self, points: torch.Tensor) -> Fields:

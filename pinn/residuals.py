@@ -35,7 +35,7 @@ hands them; they are never differentiated by hand.
 The paper's problem has no boundary conditions. :func:`wall_residuals` writes the
 scene's wall conditions (``[walls]``, the same ones the CFD solver applies at x = +-W/2)
 as residuals at wall points, for a preset that asks for them (``walls``,
-:class:`pinn.training.Preset`): impermeability u_x = 0; for the axial velocity no slip
+:class:`pinn.recipes.Preset`): impermeability u_x = 0; for the axial velocity no slip
 (u_z = 0), free slip (zero shear, mu du_z/dn = 0) or the Johnson-Jackson partial slip
 (mu du_z/dn + C u_z = 0, :func:`cfd.closures.wall_slip_coefficient`); for the granular
 energy the adiabatic wall (k dTh/dn = 0) or the Johnson-Jackson flux (k dTh/dn = C u_z^2

@@ -24,6 +24,8 @@ import math
 
 import torch
 
+from pinn.losses import DATA_TERMS, PHYSICS_TERMS, loss_terms, noise_floor_spreads, noise_floors, weighted_total
+
 
 class GradientNormBalance:
     """Per-term weights by gradient norms (module docstring) over the loss terms ``names``."""
@@ -94,7 +96,7 @@ class DiscrepancyControl:
     here against the physics.
 
     At the true field a data term reads, in expectation, its noise ``floors[name]`` (the
-    misfit that the probes' stated noise alone gives, :func:`pinn.training.noise_floors`). A term
+    misfit that the probes' stated noise alone gives, :func:`pinn.losses.noise_floors`). A term
     below its floor is fitting noise, so its factor falls; it never rises above 1, the
     recipe's own weight, so noise-free or well-fitted terms keep the recipe. Every
     ``every`` steps each factor is multiplied by (L / floor)^``power`` from a moving
@@ -106,7 +108,7 @@ class DiscrepancyControl:
     ``bands[name]`` b (relative, default 0) widens the floor to [floor (1 - b), floor
     (1 + b)]: a misfit inside it holds the factor, one outside is moved towards the
     nearer edge. The floor is itself a mean over noisy probes, with a relative scatter
-    (:func:`pinn.training.noise_floor_spreads`) within which a misfit below the floor is
+    (:func:`pinn.losses.noise_floor_spreads`) within which a misfit below the floor is
     no evidence of fitting noise; b = 0 is the plain rule, step for step."""
 
     def __init__(self, floors: dict[str, float], every: int = 250, alpha: float = 0.9, power: float = 0.5,
@@ -162,3 +164,104 @@ class DiscrepancyControl:
         self.factors.update({name: float(value) for name, value in state.get("factors", {}).items()})
         self.average = {name: float(value) for name, value in state.get("average", {}).items()}
         self.seen = int(state.get("seen", 0))
+
+
+# -- the weightings a preset names (``loss_balance``), each with ``weigh``, ``log_entries``
+# -- and a state for checkpoints
+class SigmoidWeighting:
+    """The paper's weights: ``loss`` = (1 - w_data) sum(L_phys) + w_data L_data with
+    w_data from :class:`pinn.recipes.DynamicWeight` (eq. 31)."""
+
+    def __init__(self, schedule):
+        self.schedule = schedule
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        w_data = self.schedule.data_weight(step, total)
+        return weighted_total(terms, w_data), w_data
+
+    def log_entries(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+class BalancedWeighting:
+    """``loss`` = sum_i lambda_i L_i over the four equations and the four data terms, the
+    lambda_i from :class:`GradientNormBalance`, re-estimated at the first Adam step of the
+    physics and every ``every`` steps after it, from the step's own collocation
+    ``points`` (the L-BFGS finish passes none and keeps them). The single terms'
+    gradients come from an eager evaluation (a compiled backward with donated buffers
+    refuses ``retain_graph``). Recorded as ``lambda_<term>`` in the history's log, and
+    as w_data the data terms' share of the weights."""
+
+    def __init__(self, balance: GradientNormBalance, model, problem, start: int):
+        self.balance, self.model, self.problem, self.start = balance, model, problem, start
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        if points is not None and self.balance.due(step, self.start):
+            self.balance.update(loss_terms(self.model, self.problem, points), self.model.parameters())
+        return {**terms, "loss": self.balance.total(terms)}, self.balance.data_share()
+
+    def log_entries(self) -> dict[str, float]:
+        weights = self.balance.weights or {}
+        return {f"lambda_{name.removeprefix('loss_')}": weights.get(name, math.nan) for name in self.balance.names}
+
+    def state_dict(self) -> dict:
+        return self.balance.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.balance.load_state_dict(state)
+
+
+class DiscrepancyWeighting(SigmoidWeighting):
+    """The paper's sigmoid w_data, with each data term scaled by its factor of
+    :class:`DiscrepancyControl`: ``loss`` = (1 - w_data) sum(L_phys) + w_data sum_i
+    factor_i L_data_i. The factors follow the Adam steps' data terms (the L-BFGS finish
+    passes no points and keeps them, so that its objective stays fixed). Recorded as
+    ``discrepancy_<field>`` in the history's log."""
+
+    def __init__(self, schedule, control: DiscrepancyControl):
+        super().__init__(schedule)
+        self.control = control
+
+    def weigh(self, terms: dict, step: int, total: int, points=None) -> tuple[dict, float]:
+        if points is not None:
+            self.control.observe(terms)
+        w_data = self.schedule.data_weight(step, total)
+        physics = sum(terms[name] for name in PHYSICS_TERMS)
+        return {**terms, "loss": (1.0 - w_data) * physics + w_data * self.control.total(terms)}, w_data
+
+    def log_entries(self) -> dict[str, float]:
+        return {f"discrepancy_{name.removeprefix('loss_data_')}": factor
+                for name, factor in self.control.factors.items()}
+
+    def state_dict(self) -> dict:
+        return self.control.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.control.load_state_dict(state)
+
+
+def make_weighting(preset, model, problem, total: int):
+    """The loss weighting the preset names (``loss_balance``) for a run of ``total`` steps."""
+    if preset.data_discrepancy and preset.loss_balance != "sigmoid":
+        raise ValueError(f"preset {preset.name}: the discrepancy control scales the sigmoid weighting's data "
+                         f"terms; it does not combine with loss_balance={preset.loss_balance!r}")
+    if preset.loss_balance == "sigmoid":
+        if preset.data_discrepancy and problem.probe_noise > 0.0:
+            bands = {name: preset.discrepancy_band * spread for name, spread in noise_floor_spreads(problem).items()}
+            return DiscrepancyWeighting(preset.weight, DiscrepancyControl(noise_floors(problem),
+                                                                          every=preset.discrepancy_every,
+                                                                          bands=bands))
+        return SigmoidWeighting(preset.weight)
+    if preset.loss_balance == "gradient_norm":
+        if total - min(preset.polish_iterations, total) <= preset.data_warmup:
+            raise ValueError(f"preset {preset.name}: the gradient-norm balance needs at least one Adam step "
+                             f"of the physics before the L-BFGS polish to estimate its weights")
+        balance = GradientNormBalance(PHYSICS_TERMS + DATA_TERMS, preset.balance_every, preset.balance_alpha)
+        return BalancedWeighting(balance, model, problem, start=preset.data_warmup)
+    raise ValueError(f"unknown loss balance {preset.loss_balance!r}")

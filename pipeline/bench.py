@@ -26,7 +26,7 @@ import torch
 from cfd.scene import load_scene
 from pinn.network import GranularPINN
 from pinn.residuals import autograd_residuals, jet_residuals
-from pinn.training import TrainingProblem, compiled_loss_terms, total_loss, weighted_total
+from pinn.losses import TrainingProblem, compiled_loss_terms, total_loss, weighted_total
 
 BLOCKS = 6
 STEPS_PER_BLOCK = 3

@@ -41,6 +41,7 @@ from cfd.scene import Scene, load_scene, parse_scene
 from pinn.consistency import PRIMARY_FIELDS, field_consistency
 from pinn.residuals import EQUATIONS
 from pipeline import cfd_stage, io, stages
+from pipeline.compare import coarsened
 from pipeline.score import l2_relative_error
 
 DEFAULT_GRIDS = ((20, 140), (40, 280), (80, 560), (160, 1120))
@@ -105,12 +106,6 @@ def ladder(base: Scene, grids, schemes, results: Path) -> list[Rung]:
                 scene, root = rung_scene(base, nx, nz, convection), results / "studies" / "cfd_ladder"
             rungs.append(Rung(nx, nz, convection, scene, cfd_stage.reference_path(scene, root)))
     return rungs
-
-
-def coarsened(fine: np.ndarray, factor: int) -> np.ndarray:
-    """Conservative average of (nz, nx) cells onto the grid ``factor`` times coarser."""
-    nz, nx = fine.shape
-    return fine.reshape(nz // factor, factor, nx // factor, factor).mean(axis=(1, 3))
 
 
 def centreline_value(dataset, name: str, height: float) -> float:

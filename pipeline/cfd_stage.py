@@ -18,13 +18,18 @@ import numpy as np
 
 from cfd import solver
 from cfd.errors import BadInput
-from cfd.scene import Scene, load_scene
+from cfd.scene import Scene, load_scene, parse_scene
 from pipeline import io
 from pipeline.progress import LogLines, eta_text, on_terminal
 
 #: The attribute that names the solver version a reference was made with.
 SOLVER_VERSION_ATTR = "cfd_solver_version"
 BENCH_SCENES = ("pipe_tiny", "pipe_coarse")
+#: ``bench cfd`` also runs this scene with this looser linear tolerance beside the
+#: scene's own (:data:`cfd.linear.REUSE_TOLERANCE` unless it sets one).
+TOLERANCE_BENCH_SCENE = "pipe_coarse"
+LOOSE_LINEAR_TOLERANCE = 1.0e-6
+TOLERANCE_COMPARED = ("u_z", "eps_s", "theta_s")
 
 
 def reference_path(scene: Scene, results_root: Path) -> Path:
@@ -281,10 +286,30 @@ def main(args) -> int:
     return 0
 
 
+def linear_tolerance_scene(base: Scene, tolerance: float) -> Scene:
+    """``base`` with ``[solver] linear_tolerance = tolerance``, as TOML text (the line
+    replaced where the scene has one, added to its ``[solver]`` table otherwise), so
+    that the scene differs from ``base`` in that setting alone."""
+    lines = [line for line in base.source_text.splitlines()
+             if not line.strip().startswith("linear_tolerance")]
+    if "[solver]" not in (line.strip() for line in lines):
+        lines.append("[solver]")  # the table is optional in a scene
+    solver_at = [line.strip() for line in lines].index("[solver]")
+    lines.insert(solver_at + 1, f"linear_tolerance = {tolerance!r}")
+    return parse_scene("\n".join(lines) + "\n",
+                       origin=f"{base.name} with linear_tolerance = {tolerance!r}", default_name=base.name)
+
+
 def bench_main(args) -> int:
     """Seconds per step, sweeps per step and total wall time of the small scenes with
     each convection scheme (upwind and the scene's own second-order one; full 10 s
-    runs, no file written), and the recorded figure of the committed reference."""
+    runs, no file written), and the recorded figure of the committed reference. Then
+    :data:`TOLERANCE_BENCH_SCENE` with its own linear tolerance beside
+    :data:`LOOSE_LINEAR_TOLERANCE`: wall and CPU time (the CPU time of this process
+    reads the same on a busy machine), steps, sweeps, and the L2 relative difference
+    (SPEC section 5) of the loose run's fields against the scene's own."""
+    from pipeline.score import l2_relative_error
+
     print(f"{'scene':<14} {'grid':>8} {'convection':>10} {'steps':>6} {'sweeps':>7} {'sweeps/step':>11} "
           f"{'wall_s':>9} {'s/step':>8}")
 
@@ -293,14 +318,21 @@ def bench_main(args) -> int:
         print(f"{name:<14} {scene.grid.nx}x{scene.grid.nz:<5} {convection:>10} {steps:>6} {sweeps:>7} "
               f"{sweeps / steps:>11.2f} {wall:>9.1f} {wall / steps:>8.3f}{note}", flush=True)
 
+    def timed(run_scene):
+        started, cpu_started = time.perf_counter(), time.process_time()
+        result = solver.run(run_scene)
+        return result, time.perf_counter() - started, time.process_time() - cpu_started
+
+    own_tolerance_run = None
     for name in BENCH_SCENES:
         scene = load_scene(name)
         for convection in dict.fromkeys(("upwind", scene.solver.convection)):
             variant = dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, convection=convection))
-            started = time.perf_counter()
-            result = solver.run(variant)
-            wall = time.perf_counter() - started
+            run = timed(variant)
+            result, wall, _ = run
             line(name, variant, convection, result.state.step, int(result.state.counters["sweeps_total"]), wall)
+            if name == TOLERANCE_BENCH_SCENE and convection == scene.solver.convection:
+                own_tolerance_run = run
     for name in ("pipe",):
         scene = load_scene(name)
         path = reference_path(scene, getattr(args, "out", Path("results")))
@@ -309,8 +341,26 @@ def bench_main(args) -> int:
             line(name, scene, str(attrs.get("convection_scheme", "upwind")), int(attrs.get("steps", 0)),
                  int(attrs.get("sweeps_total", 0)), float(attrs.get("wall_time_s", float("nan"))),
                  f"  (recorded in {path})")
+
+    scene = load_scene(TOLERANCE_BENCH_SCENE)
+    loose = linear_tolerance_scene(scene, LOOSE_LINEAR_TOLERANCE)
+    if own_tolerance_run is None:  # the loop above ran it unless the scene left BENCH_SCENES
+        own_tolerance_run = timed(scene)
+    loose_run = timed(loose)
+    print(f"\n{TOLERANCE_BENCH_SCENE} ({scene.solver.convection}), linear tolerance of the solves that reuse "
+          f"LU factors; L2 of each run's fields against the scene's own tolerance:")
+    print(f"{'linear_tolerance':<18} {'steps':>6} {'sweeps':>7} {'wall_s':>9} {'cpu_s':>9} {'s/step':>8} "
+          + " ".join(f"{'L2 ' + name:>11}" for name in TOLERANCE_COMPARED))
+    reference = own_tolerance_run[0].mean
+    for label, (result, wall, cpu) in ((f"{scene.solver.linear_tolerance:.0e} (scene)", own_tolerance_run),
+                                       (f"{LOOSE_LINEAR_TOLERANCE:.0e}", loose_run)):
+        steps = max(result.state.step, 1)
+        differences = " ".join(f"{l2_relative_error(result.mean[name], reference[name]):>11.2e}"
+                               for name in TOLERANCE_COMPARED)
+        print(f"{label:<18} {steps:>6} {int(result.state.counters['sweeps_total']):>7} {wall:>9.1f} "
+              f"{cpu:>9.1f} {wall / steps:>8.3f} {differences}", flush=True)
     return 0
 
 
-__all__ = ["run_cfd", "is_up_to_date", "main", "bench_main", "save_checkpoint", "load_checkpoint",
-           "reference_dataset", "diagnostics", "summary"]
+__all__ = ["run_cfd", "is_up_to_date", "main", "bench_main", "linear_tolerance_scene", "save_checkpoint",
+           "load_checkpoint", "reference_dataset", "diagnostics", "summary"]

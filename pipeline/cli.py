@@ -30,6 +30,16 @@ class _Parser(argparse.ArgumentParser):
         raise BadInput(f"{self.prog}: {message}")
 
 
+def _positive_minutes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number of minutes, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="pipeline", description="Granular-flow reconstruction with PINNs.")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -48,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     cfd = stages.add_parser("cfd", help="CFD reference -> results/reference/<scene>.nc")
     common(cfd)
     cfd.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    cfd.add_argument("--fine", action="store_true",
+                     help="the scene on a grid twice as fine (second order), averaged onto its own grid -> "
+                          "results/reference/<scene>_fine.nc: the reference's own error in every score "
+                          "(resumes from its checkpoint)")
 
     def reference(stage: argparse.ArgumentParser) -> None:
         stage.add_argument("--reference", type=Path, metavar="F",
@@ -64,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         stage.add_argument("--budget", default="default", help="training preset and length (default: default)")
         stage.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
 
+    def time_cap(stage: argparse.ArgumentParser) -> None:
+        stage.add_argument("--max-minutes", type=_positive_minutes, default=None, metavar="M",
+                           help="stop the training after M minutes of wall time, on purpose: the run is "
+                                "recorded as capped and is never up to date for the uncapped command "
+                                "(a budget is otherwise its steps on any machine)")
+
     sample = stages.add_parser("sample", help="probe data -> results/<scene>/<probes>/probes.nc")
     common(sample)
     reference(sample)
@@ -76,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     reference(train)
     probes(train)
     training(train)
+    time_cap(train)
     train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     train.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
                        help="also train on the probes less a held-out set and score it -> validation.json: "
@@ -97,6 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     reference(run_all)
     probes(run_all)
     training(run_all)
+    time_cap(run_all)
     run_all.add_argument("--seed", type=int, default=0)
     run_all.add_argument("--noise", type=float, default=0.0)
     run_all.add_argument("--validate", nargs="?", const="points", default=None, choices=VALIDATION_SPLITS,
@@ -116,9 +138,27 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--developed-from", type=float, default=None, metavar="Z",
                        help="with --residual: height (m) where the developed region starts "
                             "(default: 0.15/0.84 of the field's height)")
+    check.add_argument("--bands", type=int, default=None, metavar="N",
+                       help="with --residual: the residual over N equal z-bands too (default: 8)")
     check.add_argument("--json", action="store_true", help="with --residual: one JSON line")
     check.add_argument("--plot", type=Path, default=None, metavar="PNG",
                        help="with --residual: also draw each equation's residual map to this PNG file")
+
+    compare = commands.add_parser("compare", help="L2 relative difference of two field files, any nested grids")
+    compare.add_argument("a", type=Path, metavar="A.nc", help="the reference field file")
+    compare.add_argument("b", type=Path, metavar="B.nc", help="the field file measured against A")
+    compare.add_argument("--var", action="append", default=[], metavar="NAME=SOURCE",
+                         help="map a quantity to the name both files use, e.g. eps_s=1-EP_G")
+    compare.add_argument("--var-a", action="append", default=[], metavar="NAME=SOURCE",
+                         help="as --var, for A alone")
+    compare.add_argument("--var-b", action="append", default=[], metavar="NAME=SOURCE",
+                         help="as --var, for B alone")
+    compare.add_argument("--scene", default=None,
+                         help="scene whose material reads both files and gives the derived fields "
+                              "(default: the scene A records, else pipe)")
+    compare.add_argument("--bands", type=int, default=None, metavar="N",
+                         help="equal z-bands of the compared grid (default: 8)")
+    compare.add_argument("--json", action="store_true", help="one JSON line")
 
     predict = commands.add_parser("predict", help="evaluate a trained model.h5 on any grid or at points")
     predict.add_argument("model", type=Path)
@@ -197,6 +237,10 @@ def dispatch(args: argparse.Namespace) -> int:
         from pipeline import cfd_stage
 
         return cfd_stage.bench_main(args)
+    if args.command == "compare":
+        from pipeline import compare
+
+        return compare.main(args)
     if args.command == "predict":
         from pipeline import predict
 

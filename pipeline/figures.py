@@ -178,13 +178,29 @@ def l2_figures(scores: dict, title: str, full_path: Path, heights_path: Path) ->
 
 
 def _log_maps(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], titles: dict[str, str], decorate,
-              colour_label: str, title: str, path: Path) -> None:
+              colour_label: str, title: str, path: Path, extra_panel=None) -> None:
     """One panel per map on the grid, |values| on a log scale from 1e-4 to 1; each
-    panel's title from ``titles``, ``decorate(ax)`` drawing what it marks."""
-    figure, axes = plt.subplots(1, len(maps), figsize=(2.6 * len(maps), 7.2), sharey=True,
-                                constrained_layout=True)
+    panel's title from ``titles``, ``decorate(ax)`` drawing what it marks;
+    ``extra_panel(ax)``, when given, draws one more panel at the right, twice as wide,
+    over the same z range and as tall."""
+    if extra_panel is None:
+        figure, axes = plt.subplots(1, len(maps), figsize=(2.6 * len(maps), 7.2), sharey=True,
+                                    constrained_layout=True)
+        axes = np.atleast_1d(axes)
+    else:
+        # twice a map's width, as tall as the maps (whose aspect is the domain's)
+        figure, axes = plt.subplots(1, len(maps) + 1, figsize=(2.6 * (len(maps) + 2), 7.2),
+                                    gridspec_kw={"width_ratios": [1] * len(maps) + [2]}, constrained_layout=True)
+        for ax in axes[1:-1]:
+            ax.sharey(axes[0])
+            ax.tick_params(labelleft=False)
+        (x_low, x_high), (z_low, z_high) = cell_faces(x), cell_faces(z)
+        axes[-1].set_box_aspect((z_high - z_low) / (x_high - x_low) / 2.0)
+        axes[-1].set_ylim(z_low, z_high)
+        extra_panel(axes[-1])
+        axes = axes[:-1]
     norm = LogNorm(vmin=1e-4, vmax=1.0)
-    for ax, (name, values) in zip(np.atleast_1d(axes), maps.items()):
+    for ax, (name, values) in zip(axes, maps.items()):
         mesh = ax.pcolormesh(x, z, np.maximum(np.abs(values), 1e-12), norm=norm, cmap="magma",
                              shading="nearest")
         decorate(ax)
@@ -193,7 +209,7 @@ def _log_maps(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], titles:
         ax.set_xticks(cell_faces(x))              # the two walls
         ax.tick_params(axis="x", labelsize=8)
         ax.set_aspect("equal")
-    np.atleast_1d(axes)[0].set_ylabel("z (m)")
+    axes[0].set_ylabel("z (m)")
     figure.colorbar(mesh, ax=axes, shrink=0.6, label=colour_label)
     figure.suptitle(title, fontsize=10)
     _save(figure, path)
@@ -203,13 +219,31 @@ def residual_map_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray
                         figures: dict, title: str, path: Path) -> None:
     """``pipeline check --residual --plot``: |residual| of each equation over the RMS
     of its largest term in the developed region (log scale, 1e-4 to 1), the developed
-    region (``region``, a mask) outlined, its RMS figures in each panel's title."""
+    region (``region``, a mask) outlined, its RMS figures in each panel's title; with
+    ``figures["bands"]``, a last panel of each equation's figure per z-band."""
     def outline(ax):
         ax.contour(x, z, region.astype(float), levels=[0.5], colors="c", linestyles="--", linewidths=0.8)
 
     titles = {equation: f"{equation}\ndeveloped {figures['developed'][equation]:.3g}, "
                         f"whole {figures['whole'][equation]:.3g}" for equation in maps}
-    _log_maps(x, z, maps, titles, outline, "|residual| / RMS of the largest term (developed)", title, path)
+    bands = figures.get("bands")
+    _log_maps(x, z, maps, titles, outline, "|residual| / RMS of the largest term (developed)", title, path,
+              extra_panel=None if not bands else lambda ax: _band_panel(ax, bands, list(maps), figures))
+
+
+def _band_panel(ax, bands: list[dict], equations: list[str], figures: dict) -> None:
+    """Each equation's band figure (:func:`pinn.consistency.band_residuals`) against z,
+    a step over each band, log scale; the developed region's start dashed."""
+    edges = [band["z_from"] for band in bands] + [bands[-1]["z_to"]]
+    for equation in equations:
+        values = [max(band[equation], 1e-12) for band in bands]
+        ax.stairs(values, edges, orientation="horizontal", label=equation, baseline=None, lw=1.4)
+    ax.axhline(figures["developed_from_z"], color="c", ls="--", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("band RMS residual /\nRMS of its largest term")
+    ax.set_title("per z-band", fontsize=9)
+    ax.grid(which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
 
 
 def seed_spread_figure(x: np.ndarray, z: np.ndarray, maps: dict[str, np.ndarray], figures: dict[str, float],

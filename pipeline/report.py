@@ -17,7 +17,7 @@ from pipeline.score import PAPER_FULL_FIELD
 from pipeline.sample import ANALYSIS_HEIGHTS
 
 #: Bumped when the report's layout changes, so that an old report is rewritten.
-REPORT_VERSION = 8
+REPORT_VERSION = 10
 
 #: The paper's range over the four analysis heights (SPEC section 5).
 PAPER_HEIGHTS = {
@@ -38,6 +38,15 @@ FIGURE_CAPTIONS = (
                         "from the reconstructions alone"),
 )
 
+
+
+def capped_text(capped: dict | None) -> str:
+    """The report's note on a run stopped by the user's time cap; "" for a full run."""
+    if not capped:
+        return ""
+    planned = capped.get("iterations_planned")
+    of = f" of {planned}" if planned is not None else ""
+    return f" (stopped at step {capped['iterations']}{of} by --max-minutes {capped['max_minutes']:g})"
 
 def _number(value) -> str:
     return "n/a" if value is None else f"{value:.2e}"
@@ -183,7 +192,8 @@ def run_table(case, member) -> list[str]:
                    f"noise {probe_attrs.get('noise', 'n/a')}"),
         ("budget", f"`{budget}` on {device}"),
         ("recipe", recipe_row(member)),
-        ("training", f"{_seconds(scores.get('wall_s'))}, {scores.get('iterations', 'n/a')} iterations"),
+        ("training", f"{_seconds(scores.get('wall_s'))}, {scores.get('iterations', 'n/a')} iterations"
+                     + capped_text(scores.get("capped"))),
         ("stage wall times", (", ".join(f"{name} {_seconds(entry.get('wall_s'))}"
                                         for name, entry in stages.items())
                               + f"; total {_seconds(sum(e.get('wall_s') or 0.0 for e in stages.values()))}")
@@ -194,26 +204,84 @@ def run_table(case, member) -> list[str]:
     return lines
 
 
+#: How scores.json's baseline interpolated the probes, in words.
+BASELINE_METHODS = {
+    "linear-in-z": "linear in z between the probe rows, each row held beyond the outermost ones",
+    "thin-plate-spline": "a thin-plate-spline RBF through the probes, in x and z scaled to a unit square",
+}
+
+
+def baseline_lines(scores: dict) -> list[str]:
+    """What the baseline is and what the physics buys over it: for each quantity, the
+    baseline's full-field L2 over this run's (above 1, the PINN beats interpolating the
+    probes alone)."""
+    baseline = scores.get("baseline")
+    if not baseline:
+        return ["Baseline: n/a (these scores predate it; `pipeline run score` adds it)."]
+    method = BASELINE_METHODS.get(baseline.get("method"), baseline.get("method", "n/a"))
+    ratios = []
+    for name in io.SCORED:
+        ours, theirs = scores["full_field"].get(name), baseline["full_field"].get(name)
+        if ours and theirs is not None:
+            ratios.append(f"`{name}` {theirs / ours:.3g}")
+    clamped = {name: count for name, count in (baseline.get("clamped_cells") or {}).items() if count}
+    lines = [f"Baseline: the probes alone, with no physics ({method}); derived quantities from its fields "
+             f"through the same closures. What the physics buys, the baseline's full-field L2 over this run's "
+             f"(above 1, the PINN does better than the interpolation): " + (", ".join(ratios) or "n/a") + "."]
+    if clamped:
+        lines[0] += (" The interpolation left the closures' range in " + ", ".join(
+            f"{count} cells of `{name}`" for name, count in clamped.items()) + ", clamped there.")
+    return lines
+
+
+def fine_lines(scores: dict) -> list[str]:
+    """The truth's own error (``reference_error``, :mod:`pipeline.fine`): the reference
+    against the scene's finer grid, beside this run scored against the reference and
+    against that finer field, full field and at each analysis height; or why there is none."""
+    own, against = scores.get("reference_error"), scores.get("against_fine") or {}
+    if not own:
+        return [f"The reference's own error: not known ({scores.get('fine_field_note', 'no fine field')})."]
+    lines = [f"The reference's own error: the reference against the same scene on the {scores.get('fine_grid')} "
+             f"grid averaged onto its own (`{scores.get('fine_field')}`); a reconstruction cannot be scored "
+             f"much below it.", "",
+             "| quantity | this run vs the reference | this run vs the fine field | reference vs the fine field |",
+             "|---|---|---|---|"]
+    for name in io.SCORED:
+        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} | "
+                     f"{_number((against.get('full_field') or {}).get(name))} | "
+                     f"{_number(own['full_field'].get(name))} |")
+    heights = list(own.get("heights", {}))
+    lines += ["", "The reference against the fine field at the analysis heights (u_z / eps_s / theta_s): "
+              + "; ".join(f"z = {h} m: " + " / ".join(_number(own["heights"][h].get(name))
+                                                      for name in ("u_z", "eps_s", "theta_s")) for h in heights)
+              + "."]
+    return lines
+
+
 def score_tables(probes: str, scores: dict, noise: bool = False) -> list[str]:
     """The full-field and per-height L2 tables, beside the paper's figures (its
-    noise-free ones for a noisy run: the paper has no noisy case), and the median and
-    range over the seeds when ``scores["seeds"]`` holds several."""
+    noise-free ones for a noisy run: the paper has no noisy case) and the probes'
+    interpolation with no physics (``scores["baseline"]``), and the median and range
+    over the seeds when ``scores["seeds"]`` holds several."""
     paper_full = PAPER_FULL_FIELD.get(probes, {})
     seeds = scores.get("seeds")
+    baseline = scores.get("baseline") or {}
+    alone_full = baseline.get("full_field", {})
     paper_label = ("its noise-free " if noise else "its ") + probes + " case" if paper_full else \
         "no figures for this case"
-    head = "| quantity | this run (seed 0) |" + (f" median of {len(seeds['seeds'])} seeds [min, max] |"
-                                                if seeds else "") + " paper |"
-    lines = [f"Full-field L2 relative error (paper: {paper_label}):", "", head,
-             "|---|---|" + ("---|" if seeds else "") + "---|"]
+    head = "| quantity | this run (seed 0) | baseline |" + (
+        f" median of {len(seeds['seeds'])} seeds [min, max] |" if seeds else "") + " paper |"
+    lines = [f"Full-field L2 relative error (paper: {paper_label}; baseline: this run's probes interpolated, "
+             f"no physics):", "", head, "|---|---|---|" + ("---|" if seeds else "") + "---|"]
     for name in io.SCORED:
         spread = ""
         if seeds:
             entry = seeds["full_field"].get(name) or {}
             spread = (f" {_number(entry.get('median'))} [{_number(entry.get('min'))}, "
                       f"{_number(entry.get('max'))}] |")
-        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} |{spread} "
-                     f"{_number(paper_full.get(name)) if name in paper_full else ''} |")
+        lines.append(f"| `{name}` | {_number(scores['full_field'].get(name))} | {_number(alone_full.get(name))} |"
+                     f"{spread} {_number(paper_full.get(name)) if name in paper_full else ''} |")
+    lines += [""] + baseline_lines(scores) + [""] + fine_lines(scores)
     if seeds:
         drawn = (["the probe points"] if probes == "random640" else []) + (["the noise"] if noise else []) + [
             "the network's initial weights", "the collocation draws"]
@@ -230,13 +298,16 @@ def score_tables(probes: str, scores: dict, noise: bool = False) -> list[str]:
                       "seed shares."]
     paper_heights = PAPER_HEIGHTS.get(probes, {})
     heights = list(scores["heights"])
-    lines += ["", "At the analysis heights (never supervised; paper's range over the four heights):", "",
-              "| quantity | " + " | ".join(f"z = {h} m" for h in heights) + " | paper |",
-              "|---|" + "---|" * (len(heights) + 1)]
+    alone_heights = baseline.get("heights", {})
+    lines += ["", "At the analysis heights (never supervised; each beside the baseline there; paper's range over "
+              "the four heights):", "",
+              "| quantity | " + " | ".join(f"z = {h} m | baseline" for h in heights) + " | paper |",
+              "|---|" + "---|---|" * len(heights) + "---|"]
     for name in io.SCORED:
         paper = paper_heights.get(name)
         paper_text = "" if paper is None else f"{paper[0]:.1e} .. {paper[1]:.1e}"
-        cells = " | ".join(_number(scores["heights"][h].get(name)) for h in heights)
+        cells = " | ".join(f"{_number(scores['heights'][h].get(name))} | "
+                           f"{_number((alone_heights.get(h) or {}).get(name))}" for h in heights)
         lines.append(f"| `{name}` | {cells} | {paper_text} |")
     return lines
 

@@ -162,3 +162,16 @@ def score(reconstruction: xr.Dataset, reference: xr.Dataset, material: Material 
     result["wall_s"] = None if wall is None else float(wall)
     result["iterations"] = None if iterations is None else int(iterations)
     return result
+
+
+def baseline_scores(baseline: xr.Dataset, reference: xr.Dataset, material: Material | None = None) -> dict:
+    """``scores.json["baseline"]`` (SPEC section 7): the full-field and per-height L2 of
+    the probes interpolated with no physics (:func:`pipeline.baseline.baseline_fields`),
+    the same formula over the same quantities as :func:`score`; with the method
+    (``linear-in-z`` or ``thin-plate-spline``) and the cells whose eps_s or theta_s the
+    baseline clamped into the closures' range."""
+    scores = score(baseline, reference, material)
+    return {"full_field": scores["full_field"], "heights": scores["heights"],
+            "method": str(baseline.attrs["baseline_method"]),
+            "clamped_cells": {name: int(baseline.attrs.get(f"baseline_clamped_{name}", 0))
+                              for name in ("eps_s", "theta_s")}}

@@ -205,19 +205,22 @@ def cfd_is_up_to_date(scene: Scene, path: Path) -> bool:
     return cfd_stage.is_up_to_date(scene, path)
 
 
-def run_train(case: Case, budget: str, device: str, resume: bool, progress: bool, seed: int = 0) -> Path:
+def run_train(case: Case, budget: str, device: str, resume: bool, progress: bool, seed: int = 0,
+              max_minutes: float | None = None) -> Path:
     from pipeline import train_stage
 
     return train_stage.run_train(case.scene, case.reference_path, case.probes_path, case.run_dir,
                                  budget=budget, device=device, resume=resume, progress=progress,
-                                 probes=case.probes, seed=seed)
+                                 probes=case.probes, seed=seed, max_minutes=max_minutes)
 
 
-def train_is_up_to_date(case: Case, budget: str, device: str, seed: int = 0) -> bool:
+def train_is_up_to_date(case: Case, budget: str, device: str, seed: int = 0,
+                        max_minutes: float | None = None) -> bool:
     from pipeline import train_stage
 
     return train_stage.is_up_to_date(case.scene, case.reference_path, case.probes_path, case.run_dir,
-                                     budget=budget, device=device, probes=case.probes, seed=seed)
+                                     budget=budget, device=device, probes=case.probes, seed=seed,
+                                     max_minutes=max_minutes)
 
 
 def training_key(case: Case, budget: str, device: str, seed: int = 0) -> str:
@@ -228,7 +231,7 @@ def training_key(case: Case, budget: str, device: str, seed: int = 0) -> str:
 
     settings = train_stage.training_settings(case.scene, case.reference_path, case.probes_path,
                                              train_stage.resolve_budget(budget), device, seed, case.probes)
-    return train_stage.settings_hash(settings)
+    return io.settings_sha256(settings, compact=False)  # the training's own form (train_stage.run_train)
 
 
 def trained_key(case: Case) -> str | None:
@@ -276,8 +279,8 @@ def stage_reference(case: Case, resume: bool = True, progress: bool = True) -> b
         _verified(case, "cfd", memo, check)
         return True
     source = case.external_reference
-    key = io.settings_sha256(stage="reference", file=io.file_sha256(source),
-                             name_map=case.name_map, scene=case.scene.content_hash)
+    key = io.settings_sha256(dict(stage="reference", file=io.file_sha256(source),
+                                  name_map=case.name_map, scene=case.scene.content_hash))
     if _recorded_key(case.reference_path) == key:
         say(f"reference up to date   {case.reference_path} (from {source})")
         return False
@@ -307,8 +310,8 @@ def _require(path: Path, stage: str) -> None:
 
 
 def sample_key(case: Case, seed: int, noise: float) -> str:
-    return io.settings_sha256(stage="sample", reference=io.file_sha256(case.reference_path),
-                              strategy=case.probes, seed=seed, noise=noise)
+    return io.settings_sha256(dict(stage="sample", reference=io.file_sha256(case.reference_path),
+                                   strategy=case.probes, seed=seed, noise=noise))
 
 
 def is_sampled(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
@@ -337,18 +340,20 @@ def stage_sample(case: Case, seed: int = 0, noise: float = 0.0) -> bool:
 
 
 def stage_train(case: Case, budget: str = "default", device: str = "cpu", resume: bool = True,
-                progress: bool = True, seed: int = 0) -> bool:
+                progress: bool = True, seed: int = 0, max_minutes: float | None = None) -> bool:
     """``reconstruction.nc`` and ``model.h5`` (the training stage's own module); ``seed``
-    draws the network's initial weights and the minibatches, as it draws the probes."""
+    draws the network's initial weights and the minibatches, as it draws the probes;
+    ``max_minutes``: the user's time cap (``--max-minutes``), part of what is up to date."""
     _require(case.reference_path, "cfd")
     _require(case.probes_path, "sample")
-    memo = lambda: _train_memo(case, budget, device, seed)  # noqa: E731
-    check = lambda: train_is_up_to_date(case, budget, device, seed)  # noqa: E731
+    memo = lambda: _train_memo(case, budget, device, seed, max_minutes)  # noqa: E731
+    check = lambda: train_is_up_to_date(case, budget, device, seed, max_minutes)  # noqa: E731
     if case.reconstruction_path.is_file() and _verified(case, "train", memo, check):
         say(f"train     up to date   {case.reconstruction_path}")
         return False
-    say(f"train     running      budget {budget!r} on {device} -> {case.run_dir}")
-    run_train(case, budget, device, resume=resume, progress=progress, seed=seed)
+    capped = "" if max_minutes is None else f", capped at {max_minutes:g} min"
+    say(f"train     running      budget {budget!r} on {device}{capped} -> {case.run_dir}")
+    run_train(case, budget, device, resume=resume, progress=progress, seed=seed, max_minutes=max_minutes)
     _verified(case, "train", memo, check)
     return True
 
@@ -361,11 +366,11 @@ def validation_key(case: Case, budget: str = "default", device: str = "cpu", see
 
     # the budget's settings for these probes (its preset's every value), not only its
     # name: a recipe changed under the same budget name is another validation
-    return io.settings_sha256(stage="validate", version=validation.VALIDATION_VERSION,
-                              scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
-                              probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
-                              settings=budget_for(resolve_budget(budget), case.probes_path).settings(),
-                              **({"split": split} if split != "points" else {}))
+    return io.settings_sha256(dict(stage="validate", version=validation.VALIDATION_VERSION,
+                                   scene=case.scene.content_hash, reference=io.file_sha256(case.reference_path),
+                                   probes=io.file_sha256(case.probes_path), budget=budget, device=device, seed=seed,
+                                   settings=budget_for(resolve_budget(budget), case.probes_path).settings(),
+                                   **({"split": split} if split != "points" else {})))
 
 
 def is_validated(case: Case, budget: str = "default", device: str = "cpu", seed: int = 0,
@@ -408,27 +413,30 @@ def stage_validate(case: Case, budget: str = "default", device: str = "cpu", see
 # and output files' bytes, the settings and the source of the code that decides -- so
 # an unchanged second call answers from the key alone and stays fast.
 _ROOT = Path(__file__).resolve().parent.parent
+#: pipeline.io and the modules it gathers, through which both stages read and write.
+_IO_MODULES = ("pipeline/io.py", "pipeline/contract.py", "pipeline/files.py", "pipeline/foreign.py")
 
 
 def _code_sha256(paths) -> str:
     files = sorted(p for pattern in paths for p in _ROOT.glob(pattern) if p.is_file())
-    return io.settings_sha256(code=[[str(p.relative_to(_ROOT)), io.file_sha256(p)] for p in files])
+    return io.settings_sha256(dict(code=[[str(p.relative_to(_ROOT)), io.file_sha256(p)] for p in files]))
 
 
 def _cfd_memo(case: Case) -> str:
-    return io.settings_sha256(stage="cfd", scene=case.scene.content_hash,
-                              reference=io.file_sha256(case.reference_path),
-                              code=_code_sha256(["cfd/*.py", "pipeline/cfd_stage.py", "pipeline/io.py"]))
+    return io.settings_sha256(dict(stage="cfd", scene=case.scene.content_hash,
+                                   reference=io.file_sha256(case.reference_path),
+                                   code=_code_sha256(["cfd/*.py", "pipeline/cfd_stage.py", *_IO_MODULES])))
 
 
-def _train_memo(case: Case, budget: str, device: str, seed: int = 0) -> str:
+def _train_memo(case: Case, budget: str, device: str, seed: int = 0, max_minutes: float | None = None) -> str:
     files = [case.reference_path, case.probes_path, case.reconstruction_path, case.model_path]
-    return io.settings_sha256(stage="train", scene=case.scene.content_hash, budget=budget, device=device,
-                              **({"seed": seed} if seed else {}),
-                              probes=case.probes,
-                              files=[io.file_sha256(p) if p.is_file() else None for p in files],
-                              code=_code_sha256(["pinn/*.py", "cfd/*.py", "pipeline/train_stage.py",
-                                                 "pipeline/io.py"]))
+    return io.settings_sha256(dict(stage="train", scene=case.scene.content_hash, budget=budget, device=device,
+                                   **({"seed": seed} if seed else {}),
+                                   **({"max_minutes": max_minutes} if max_minutes is not None else {}),
+                                   probes=case.probes,
+                                   files=[io.file_sha256(p) if p.is_file() else None for p in files],
+                                   code=_code_sha256(["pinn/*.py", "cfd/*.py", "pipeline/train_stage.py",
+                                                      *_IO_MODULES])))
 
 
 def read_log(case: Case) -> dict:
@@ -456,12 +464,20 @@ def _verified(case: Case, stage: str, memo, check) -> bool:
 def _score_key(case: Case, siblings: dict[int, Case]) -> str:
     # layout 2: scores.json carries time_to_paper_s, read from model.h5's monitor record;
     # layout 3: and, for a seed-0 run with other seeds beside it, their spread;
-    # layout 4: and how far apart their reconstructions lie (seed_disagreement)
-    return io.settings_sha256(stage="score", layout=4, reference=io.file_sha256(case.reference_path),
-                              reconstruction=io.file_sha256(case.reconstruction_path),
-                              seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()},
-                              fields={seed: io.file_sha256(member.reconstruction_path)
-                                      for seed, member in siblings.items() if member.reconstruction_path.is_file()})
+    # layout 4: and how far apart their reconstructions lie (seed_disagreement);
+    # layout 5: and the probes interpolated alone, with no physics (baseline);
+    # layout 6: and the reference's own error against the scene's fine field (pipeline.fine)
+    from pipeline.fine import fine_path
+
+    fine = fine_path(case.scene, case.results)
+    return io.settings_sha256(dict(
+        stage="score", layout=6, reference=io.file_sha256(case.reference_path),
+        fine=io.file_sha256(fine) if fine.is_file() and case.external_reference is None else None,
+        reconstruction=io.file_sha256(case.reconstruction_path),
+        probes=io.file_sha256(case.probes_path) if case.probes_path.is_file() else None,
+        seeds={seed: io.file_sha256(member.scores_path) for seed, member in siblings.items()},
+        fields={seed: io.file_sha256(member.reconstruction_path)
+                for seed, member in siblings.items() if member.reconstruction_path.is_file()}))
 
 
 def seed_fields(case: Case, siblings: dict[int, Case]) -> list[dict] | None:
@@ -494,11 +510,14 @@ def is_scored(case: Case, budget: str = "default", device: str = "cpu", seed: in
 
 def stage_score(case: Case) -> bool:
     """``scores.json`` (SPEC sections 5 and 7)."""
+    from pipeline.baseline import baseline_fields
     from pipeline.figures import read_history
-    from pipeline.score import score, seed_disagreement, seed_spread, time_to_paper
+    from pipeline.fine import fine_scores
+    from pipeline.score import baseline_scores, score, seed_disagreement, seed_spread, time_to_paper
 
     _require(case.reference_path, "cfd")
     _require(case.reconstruction_path, "train")
+    _require(case.probes_path, "sample")
     siblings = seed_siblings(case)
     key = _score_key(case, siblings)
     if _recorded_key(case.scores_path) == key:
@@ -507,6 +526,10 @@ def stage_score(case: Case) -> bool:
     reconstruction = io.read_field(case.reconstruction_path)
     reference = io.read_field(case.reference_path)
     scores = score(reconstruction, reference, case.scene.material)
+    baseline = baseline_fields(io.read_probes(case.probes_path), reference, case.scene.material,
+                               origin=str(case.probes_path))
+    scores["baseline"] = baseline_scores(baseline, reference, case.scene.material)
+    scores.update(fine_scores(case, reference, reconstruction))
     history = read_history(case.model_path)
     scores["time_to_paper_s"] = time_to_paper(
         history.get("monitor_wall_s"), {name: history.get(f"l2_{name}") for name in ("u_z", "eps_s", "theta_s")},
@@ -516,6 +539,11 @@ def stage_score(case: Case) -> bool:
             scores["wall_s"] = float(history["wall_s"][-1])
         if scores["iterations"] is None and history.get("iteration") is not None:
             scores["iterations"] = int(history["iteration"][-1])
+    if "max_minutes" in reconstruction.attrs:
+        # a run stopped on purpose (--max-minutes): said beside its scores, never hidden
+        scores["capped"] = {"max_minutes": float(reconstruction.attrs["max_minutes"]),
+                            "iterations": int(reconstruction.attrs.get("iterations", -1)),
+                            "iterations_planned": reconstruction.attrs.get("iterations_planned")}
     if siblings:
         scores["seeds"] = seed_spread({0: scores, **{seed: json.loads(member.scores_path.read_text())
                                                      for seed, member in siblings.items()}})
@@ -524,9 +552,10 @@ def stage_score(case: Case) -> bool:
             scores["seeds"]["disagreement"] = seed_disagreement(fields)[0]
     scores.update({"scene": case.scene.name, "probes": case.probes, KEY: key})
     io.write_bytes_atomic((json.dumps(scores, indent=2) + "\n").encode(), case.scores_path)
-    full = scores["full_field"]
+    full, alone = scores["full_field"], scores["baseline"]["full_field"]
     say(f"score     wrote        {case.scores_path} (full field L2: u_z {full['u_z']:.3g}, "
-        f"eps_s {full['eps_s']:.3g}, theta_s {full['theta_s']:.3g})")
+        f"eps_s {full['eps_s']:.3g}, theta_s {full['theta_s']:.3g}; probes alone: u_z {alone['u_z']:.3g}, "
+        f"eps_s {alone['eps_s']:.3g}, theta_s {alone['theta_s']:.3g})")
     return True
 
 
@@ -544,8 +573,8 @@ def seed_maps(case: Case) -> dict | None:
 def figures_key(case: Case) -> str:
     files = (case.reference_path, case.probes_path, case.reconstruction_path, case.scores_path)
     model = io.file_sha256(case.model_path) if case.model_path.is_file() else None
-    return io.settings_sha256(stage="figures", files=[io.file_sha256(p) for p in files], model=model,
-                              version=FIGURES_VERSION)
+    return io.settings_sha256(dict(stage="figures", files=[io.file_sha256(p) for p in files], model=model,
+                                   version=FIGURES_VERSION))
 
 
 def stage_figures(case: Case) -> bool:
@@ -620,8 +649,8 @@ def stage_report(case: Case) -> bool:
                       io.file_sha256(manifest) if manifest.is_file() else None,
                       io.file_sha256(member.validation_path) if member.validation_path.is_file() else None,
                       # what ran and when, not the remembered checks, which change without a run
-                      io.settings_sha256(stages=read_log(member).get("stages", {}))])
-    key = io.settings_sha256(stage="report", parts=parts, version=report.REPORT_VERSION)
+                      io.settings_sha256(dict(stages=read_log(member).get("stages", {})))])
+    key = io.settings_sha256(dict(stage="report", parts=parts, version=report.REPORT_VERSION))
     if _recorded_key(case.report_path) == key:
         say(f"report    up to date   {case.report_path}")
         return False
@@ -642,7 +671,7 @@ def _log_stage(case: Case, stage: str, wall_s: float, extra: dict | None = None)
 
 def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: int = 0,
              noise: float = 0.0, progress: bool = True, report: bool = True,
-             validate: bool | str | None = False) -> int:
+             validate: bool | str | None = False, max_minutes: float | None = None) -> int:
     """Every stage of one case that is not up to date; the count of stages that ran.
     ``validate`` (True or a split of :data:`pipeline.validation.SPLITS`) adds the
     held-out probe validation after the score."""
@@ -652,8 +681,8 @@ def run_case(case: Case, *, budget: str = "default", device: str = "cpu", seed: 
         ("cfd", lambda: stage_reference(case, resume=True, progress=progress), {}),
         ("sample", lambda: stage_sample(case, seed=seed, noise=noise), {"seed": seed, "noise": noise}),
         ("train", lambda: stage_train(case, budget=budget, device=device, resume=True, progress=progress,
-                                      seed=seed),
-         {"budget": budget, "device": device}),
+                                      seed=seed, max_minutes=max_minutes),
+         {"budget": budget, "device": device, **({"max_minutes": max_minutes} if max_minutes else {})}),
         ("score", lambda: stage_score(case), {}),
         ("figures", lambda: stage_figures(case), {}),
     ]
@@ -690,13 +719,16 @@ def headline(case: Case) -> list[str]:
 
     if not case.scores_path.is_file():
         return [f"report: {case.report_path}"]
-    full = json.loads(case.scores_path.read_text())["full_field"]
+    scores = json.loads(case.scores_path.read_text())
+    full, alone = scores["full_field"], (scores.get("baseline") or {}).get("full_field", {})
     paper = PAPER_FULL_FIELD.get(case.probes, {})
-    lines = [f"full-field L2 relative error, {case.name}/{case.run_dir.name}:", f"  {'':<8} {'this run':>9} {'paper':>8}"]
+    lines = [f"full-field L2 relative error, {case.name}/{case.run_dir.name}:",
+             f"  {'':<8} {'this run':>9} {'paper':>8} {'probes alone':>12}"]
     for name in ("u_z", "eps_s", "theta_s"):
         ours = "n/a" if full.get(name) is None else f"{full[name]:.2e}"
         theirs = f"{paper[name]:.1e}" if name in paper else "n/a"
-        lines.append(f"  {name:<8} {ours:>9} {theirs:>8}")
+        interpolated = "n/a" if alone.get(name) is None else f"{alone[name]:.2e}"
+        lines.append(f"  {name:<8} {ours:>9} {theirs:>8} {interpolated:>12}")
     lines.append(f"report: {case.report_path}")
     return lines
 
@@ -715,8 +747,8 @@ def check_main(args: argparse.Namespace) -> int:
     if getattr(args, "residual", False):
         return _check_residual(args, scene, name_map)
     if (getattr(args, "json", False) or getattr(args, "developed_from", None) is not None
-            or getattr(args, "plot", None) is not None):
-        raise BadInput("pipeline check: --json, --developed-from and --plot go with --residual")
+            or getattr(args, "plot", None) is not None or getattr(args, "bands", None) is not None):
+        raise BadInput("pipeline check: --json, --developed-from, --bands and --plot go with --residual")
     try:
         io.validate_field(raw, str(args.file), scene.material.eps_max)
         form = "already in the contract form (SPEC section 6)"
@@ -733,19 +765,38 @@ def check_main(args: argparse.Namespace) -> int:
 
 
 def _check_scene(args: argparse.Namespace, raw) -> Scene:
-    """``--scene`` when given; else the scene a project file records; else ``pipe``."""
-    if getattr(args, "scene", None):
-        return load_scene(args.scene)
+    return field_scene(raw, args.file, getattr(args, "scene", None))
+
+
+def field_scene(raw, origin, requested: str | None = None) -> Scene:
+    """``requested`` (a ``--scene``) when given; else the scene a project file
+    records; else ``pipe``."""
+    if requested:
+        return load_scene(requested)
     recorded = raw.attrs.get("scene_toml")
     if isinstance(recorded, str) and recorded.strip():
-        return parse_scene(recorded, origin=f"{args.file} (its scene_toml attribute)",
+        return parse_scene(recorded, origin=f"{origin} (its scene_toml attribute)",
                            default_name=str(raw.attrs.get("scene", "scene")))
     return load_scene("pipe")
 
 
+#: ``check --residual`` and ``compare``: equal z-bands unless ``--bands`` says otherwise.
+DEFAULT_BANDS = 8
+
+
+def band_count(args: argparse.Namespace) -> int:
+    """``--bands N`` (DEFAULT_BANDS when not given); N must be 1 or more."""
+    count = getattr(args, "bands", None)
+    if count is None:
+        return DEFAULT_BANDS
+    if count < 1:
+        raise BadInput(f"--bands {count}: the number of z-bands must be 1 or more")
+    return count
+
+
 def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, str]) -> int:
     """``check --residual``: the steady-KTGF consistency figures (SPEC section 7)."""
-    from pinn.consistency import consistency_maps
+    from pinn.consistency import band_regions, consistency_maps
 
     plot = getattr(args, "plot", None)
     if plot is not None and plot.suffix.lower() != ".png":
@@ -760,7 +811,12 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     if developed_from is not None and not z[0] < developed_from < z[-1]:
         raise BadInput(f"--developed-from {developed_from}: must lie inside the field's z range "
                        f"({z[0]:.6g}, {z[-1]:.6g}) m")
-    figures, maps, developed = consistency_maps(x, z, fields, scene, developed_from)
+    bands = band_count(args)
+    try:
+        band_regions(x, z, bands)
+    except ValueError as error:  # more bands than the grid has rows for
+        raise BadInput(f"{args.file}: --bands {bands}: {error}") from None
+    figures, maps, developed = consistency_maps(x, z, fields, scene, developed_from, bands)
     if plot is not None:
         from pipeline.figures import residual_map_figure
 
@@ -775,6 +831,13 @@ def _check_residual(args: argparse.Namespace, scene: Scene, name_map: dict[str, 
     for equation in figures["developed"]:
         say(f"  {equation:<12} {figures['developed'][equation]:>10.3g} {figures['whole'][equation]:>10.3g}")
     say(f"  developed region: z > {figures['developed_from_z']:.4g} m, two cells off the walls and the outlet")
+    say(f"  per z-band (cells two off the walls, the inlet and the outlet; each relative to its band's "
+        f"largest term):")
+    say(f"  {'z (m)':<15} " + " ".join(f"{equation:>10}" for equation in figures["developed"]))
+    for band in figures["bands"]:
+        where = f"{band['z_from']:.4g} - {band['z_to']:.4g}"
+        say(f"  {where:<15} " + " ".join(f"{band[equation]:>10.3g}" for equation in figures["developed"])
+            + ("  developed" if band["z_from"] >= figures["developed_from_z"] - 1e-12 else ""))
     if plot is not None:
         say(f"  residual maps: {plot}")
     return 0
@@ -792,6 +855,11 @@ def main(args: argparse.Namespace) -> int:
     if args.stage == "cfd":
         if case.external_reference is not None:
             raise BadInput("pipeline run cfd: --reference replaces the CFD stage; use it with sample, train or all")
+        if getattr(args, "fine", False):
+            from pipeline.fine import run_fine
+
+            run_fine(case.scene, case.results, progress=progress_wanted(args))
+            return 0
         path = case.reference_path
         if not args.resume and path.is_file() and cfd_is_up_to_date(case.scene, path):
             say(f"cfd       up to date   {path}; nothing to do")
@@ -807,7 +875,8 @@ def main(args: argparse.Namespace) -> int:
         if case.external_reference is not None:
             stage_reference(case)
         stage_train(case, budget=args.budget, device=args.device, resume=args.resume,
-                    progress=progress_wanted(args), seed=int(getattr(args, "seed", 0) or 0))
+                    progress=progress_wanted(args), seed=int(getattr(args, "seed", 0) or 0),
+                    max_minutes=getattr(args, "max_minutes", None))
         if getattr(args, "validate", None):
             stage_validate(case, budget=args.budget, device=args.device, seed=int(getattr(args, "seed", 0) or 0),
                            progress=progress_wanted(args), split=args.validate)
@@ -824,7 +893,8 @@ def main(args: argparse.Namespace) -> int:
         # another seed or noise level is another run: results/<case>/<probes>_noise0.05_seed1/
         case = case.with_variant(args.seed, args.noise)
         ran = run_case(case, budget=args.budget, device=args.device, seed=args.seed, noise=args.noise,
-                       progress=progress_wanted(args), validate=getattr(args, "validate", None))
+                       progress=progress_wanted(args), validate=getattr(args, "validate", None),
+                       max_minutes=getattr(args, "max_minutes", None))
         elapsed = time.perf_counter() - started
         if ran == 0:
             say(f"pipeline: everything is up to date for {case.name}/{case.probes}; nothing to do "

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import time
 from pathlib import Path
 
@@ -130,12 +129,10 @@ def run_cases(args: argparse.Namespace, case: stages.Case, cases, ready=(), on_d
 
 def trained_steps(case: stages.Case, budget: str) -> str:
     """What a finished case's training did, for the study's log: its steps and wall
-    time, and a warning when the wall-time guard (:func:`pipeline.train_stage.wall_guard`)
-    stopped it short of the budget's steps (a slower or loaded machine): the table names
-    such a run too, but a study of many hours should say so when it happens, not at its
-    end."""
-    from pinn.training import BUDGETS
-    from pipeline import train_stage
+    time, and a warning when a time cap (``--max-minutes`` or its alias
+    ``$GRANULAR_PINN_WALL_GUARD_S``) stopped it short of the budget's steps: the table
+    names such a run too, but a study of many hours should say so when it happens."""
+    from pinn.recipes import BUDGETS
 
     scores = json.loads(case.scores_path.read_text())
     steps, wall_s = scores.get("iterations"), scores.get("wall_s")
@@ -144,43 +141,27 @@ def trained_steps(case: stages.Case, budget: str) -> str:
     text = f" ({steps} steps, {wall_s:.0f} s of training)"
     if not _short_of_budget(steps, budget):
         return text
-    planned = BUDGETS[budget]
-    recorded = recorded_wall_limit(case)
-    guard = recorded if recorded is not None else train_stage.wall_guard(planned)
-    guarded = recorded is not None or (guard is not None and wall_s >= guard)
-    whose = "the budget's" if guard == planned.max_wall_s else f"${train_stage.WALL_GUARD_VARIABLE}'s"
-    why = f"{whose} {guard:g} s guard stopped it" if guarded else "it stopped"
-    return text + (f" SHORT: {why} at {steps} of {planned.iterations} steps, so its error is not the "
-                   f"budget's; to train it in full, delete {case.run_dir} and rerun on a faster or idle machine "
-                   f"or with a longer ${train_stage.WALL_GUARD_VARIABLE} (its row in the study's CSV does not "
-                   f"stand for it)")
+    cap = recorded_cap_minutes(case)
+    why = f"a time cap of {cap:g} min stopped it" if cap is not None else "it stopped"
+    return text + (f" SHORT: {why} at {steps} of {BUDGETS[budget].iterations} steps, so its error is not the "
+                   f"budget's; to train it in full, rerun without --max-minutes (and without "
+                   f"$GRANULAR_PINN_WALL_GUARD_S) (its row in the study's CSV does not stand for it)")
 
 
-def recorded_wall_limit(case: stages.Case) -> float | None:
-    """The wall-time limit that the run's own record (``model.h5``'s events) says stopped
-    it, in seconds; None when it records none (or there is no readable model.h5). Read
-    from the run, not from this machine's ``$GRANULAR_PINN_WALL_GUARD_S``, so that a run
-    stopped under another guard than the one set now is named by the guard it had."""
-    from pipeline import train_stage
-
-    if not case.model_path.is_file():
-        return None
+def recorded_cap_minutes(case: stages.Case) -> float | None:
+    """The time cap in minutes the run's reconstruction records (``max_minutes``); None
+    for an uncapped run or an unreadable file."""
     try:
-        state, _ = train_stage.read_checkpoint(case.model_path)
+        value = io.open_dataset(case.reconstruction_path).attrs.get("max_minutes")
     except BadInput:
         return None
-    reasons = state.get("history", {}).get("events", {}).get("reason", [])
-    for reason in reversed(list(reasons)):
-        match = re.fullmatch(r"wall-time limit (\S+) s reached", str(reason))
-        if match:
-            return float(match.group(1))
-    return None
+    return None if value is None else float(value)
 
 
 def _short_of_budget(steps: int | None, budget: str) -> bool:
-    """Whether a training stopped before its budget's steps (the wall-time guard, on a
-    slower or loaded machine): its error is then not the budget's."""
-    from pinn.training import BUDGETS
+    """Whether a training stopped before its budget's steps (a time cap): its error is
+    then not the budget's."""
+    from pinn.recipes import BUDGETS
 
     return budget in BUDGETS and steps is not None and steps < BUDGETS[budget].iterations
 
@@ -416,7 +397,7 @@ def write_sparsity_outputs(case: stages.Case, budget: str, seeds: list[int], noi
     steps (its wall-time guard stops a run early on a slower or loaded machine) is named
     under the table: its error is not the budget's. ``code``: the code the study runs
     (:func:`pipeline.report.code_commit` when it started; now if None)."""
-    from pinn.training import BUDGETS
+    from pinn.recipes import BUDGETS
 
     rows = ["strategy,points,noise,seed,region," + ",".join(SHOWN) + f",iterations,train_wall_s,{TRAINING_COLUMN}"]
     for (probes, seed, noise), (points, regions, (steps, wall_s), key) in runs.items():
@@ -581,7 +562,7 @@ def run_cost_one(args: argparse.Namespace, budget: str, *, progress: bool = Fals
 
 def _cost_grid(args: argparse.Namespace) -> list[tuple[str, str, str]]:
     """(budget, engine, the budget that runs it) for every pair asked for."""
-    from pinn.training import BUDGETS, ENGINES, engine_budget
+    from pinn.recipes import BUDGETS, ENGINES, engine_budget
 
     budgets = [b for b in (args.budgets or ",".join(COST_BUDGETS)).split(",") if b]
     engines = [e for e in (args.engines or ",".join(COST_ENGINES)).split(",") if e]
@@ -629,7 +610,7 @@ def cost_points(model_path: Path) -> dict[str, np.ndarray]:
 
 
 def write_cost_outputs(case: stages.Case, grid, out: Path, stem: str) -> None:
-    from pinn.training import BUDGETS
+    from pinn.recipes import BUDGETS
     from pipeline import figures
     from pipeline.score import PAPER_FULL_FIELD
 

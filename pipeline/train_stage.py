@@ -25,7 +25,6 @@ probe file contents, the budget (with its preset), the seed and the device.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -39,8 +38,9 @@ import xarray as xr
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.network import HIDDEN_LAYERS, HIDDEN_WIDTH, GranularPINN
-from pinn.training import (BUDGETS, ENGINES, PRESETS, Budget, TrainingProblem, build_model, engine_budget,
-                            predict, probe_heights, recorded_network_options, train)
+from pinn.losses import TrainingProblem, probe_heights
+from pinn.recipes import BUDGETS, ENGINES, PRESETS, Budget, engine_budget
+from pinn.training import build_model, predict, recorded_network_options, train
 from pipeline import io
 from pipeline.score import l2_relative_error
 
@@ -82,55 +82,38 @@ def resolve_device(device: str) -> torch.device:
     return torch.device("cpu")
 
 
-#: The environment variable that replaces the budgets' wall-time guard on one machine
-#: (:func:`wall_guard`).
+#: Retired: the budgets' wall-time guard made a result depend on the machine's speed.
+#: A time cap is now ``--max-minutes`` alone; this variable, when set, is its alias.
 WALL_GUARD_VARIABLE = "GRANULAR_PINN_WALL_GUARD_S"
 
 
-def wall_guard(budget: Budget) -> float | None:
-    """The wall-time guard of a training, in seconds: ``$GRANULAR_PINN_WALL_GUARD_S``
-    when set ("none" for no guard), else the budget's ``max_wall_s``.
-
-    The guard is not part of the training's key: one that does not fire leaves the
-    result as it is, and one that fires leaves the run short of its budget's steps,
-    which the scores and the studies mark (SHORT; such a study row never stands). The
-    variable is for a machine slower than the budgets were sized for: this project's
-    2-core host ran for hours at 2.2x its documented step time (``pipeline bench pinn
-    --threads 1``: 77-89 ms a step against 35.4), where no default-budget training ends
-    inside the budget's 1020 s and a study would train its cases again forever."""
+def time_cap_minutes(max_minutes: float | None) -> float | None:
+    """The user's time cap on a training in minutes: ``max_minutes`` (``--max-minutes``),
+    else ``$GRANULAR_PINN_WALL_GUARD_S`` in seconds ("none" or unset: no cap). A bad
+    value is named in a BadInput."""
+    if max_minutes is not None:
+        if not (np.isfinite(max_minutes) and max_minutes > 0.0):
+            raise BadInput(f"--max-minutes {max_minutes}: expected a positive number of minutes")
+        return float(max_minutes)
     text = os.environ.get(WALL_GUARD_VARIABLE, "").strip()
-    if not text:
-        return budget.max_wall_s
-    if text.lower() == "none":
+    if not text or text.lower() == "none":
         return None
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
     if not (np.isfinite(value) and value > 0.0):
-        raise BadInput(f"${WALL_GUARD_VARIABLE}={text!r}: expected a positive number of seconds, or 'none' "
-                       f"for no wall-time guard")
-    return value
-
-
-def _seconds(value: float | None) -> str:
-    return "none" if value is None else f"{value:g} s"
+        raise BadInput(f"${WALL_GUARD_VARIABLE}={text!r}: expected a positive number of seconds (an alias of "
+                       f"--max-minutes), or 'none'")
+    return value / 60.0
 
 
 def pick_threads(threads: int | None = None) -> int:
     """Torch threads for training: ``threads``, else $GRANULAR_PINN_THREADS, else every
     core when no other process is running on the machine, and one when others are.
 
-    Measured with ``pipeline bench pinn --threads N`` (4096 points, float32, compiled
-    jets, ms per training step) on the project's 2-core machine:
-
-    | machine                          | 1 thread | 2 threads |
-    |----------------------------------|----------|-----------|
-    | idle                             | 35.4     | 25.7      |
-    | one other CPU-bound process      | 36.5     | 53.8      |
-
-    Two threads are 1.4x faster alone and 1.5x slower beside one busy process (OpenMP
-    threads that share a core spin-wait on each other). Others are counted from the
+    Two threads are faster alone and slower beside one busy process, since OpenMP
+    threads that share a core spin-wait on each other (docs/cost.md#threads). Others are counted from the
     instantaneous number of running tasks (/proc/loadavg, less this process; the
     median of five looks 0.1 s apart), not from the 1-minute load average, which
     still counts this process's own CFD stage after ``run all`` has finished it.
@@ -165,14 +148,6 @@ def other_running_tasks(looks: int = 5, pause: float = 0.1) -> int | None:
         if look < looks - 1:
             time.sleep(pause)
     return int(statistics.median(counts))
-
-
-def _file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _probes_from_reference(reference: xr.Dataset, strategy: str, seed: int) -> xr.Dataset:
@@ -303,12 +278,13 @@ def mirror_asymmetry(scene: Scene, reference) -> tuple[float, str]:
 
 
 def training_settings(scene: Scene, reference_path: Path, probes_path: Path | None, budget: Budget,
-                      device: str, seed: int, probes: str) -> dict:
+                      device: str, seed: int, probes: str, max_minutes: float | None = None) -> dict:
     """Everything the result depends on; its hash is the stage's cache key. A preset
     with ``mirror`` keeps it only where the scene and the reference are symmetric
     (:func:`mirror_asymmetry` within :data:`MIRROR_TOLERANCE`); the recorded preset says
     what was used, and ``mirror_note`` why it was switched off. The budget is the one it
-    is for these probes (:meth:`Budget.for_probes`: noisy probes may have their own preset)."""
+    is for these probes (:meth:`Budget.for_probes`: noisy probes may have their own preset).
+    A time cap (``max_minutes``) is recorded only when set, so uncapped keys stay as they were."""
     has_probes_file = probes_path is not None and Path(probes_path).is_file()
     probes = _probe_label(probes_path, probes)
     chosen = budget_for(budget, probes_path, probes).settings()
@@ -320,13 +296,14 @@ def training_settings(scene: Scene, reference_path: Path, probes_path: Path | No
     return {
         "stage": STAGE_VERSION,
         "scene_sha256": scene.content_hash,
-        "reference_sha256": _file_sha256(Path(reference_path)),
+        "reference_sha256": io.file_sha256(Path(reference_path)),
         "probes": probes,
-        "probes_sha256": _file_sha256(Path(probes_path)) if has_probes_file else f"from reference: {probes}",
+        "probes_sha256": io.file_sha256(Path(probes_path)) if has_probes_file else f"from reference: {probes}",
         "network": {"hidden_layers": HIDDEN_LAYERS, "hidden_width": HIDDEN_WIDTH},
         **chosen,
         "device": device,
         "seed": seed,
+        **({"max_minutes": float(max_minutes)} if max_minutes is not None else {}),
     }
 
 
@@ -352,13 +329,9 @@ def budget_for(budget: Budget, probes_path: Path | None, strategy: str | None = 
     return budget.for_probes(probe_noise(probes, str(probes_path)), layout_heights(probes))
 
 
-def settings_hash(settings: dict) -> str:
-    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
-
-
 def is_up_to_date(scene: Scene | str, reference_path: Path, probes_path: Path | None, out_dir: Path,
                   budget: str | Budget = "default", device: str = "cpu", *, seed: int = 0,
-                  probes: str = "heights8") -> bool:
+                  probes: str = "heights8", max_minutes: float | None = None) -> bool:
     """True when model.h5 and reconstruction.nc exist in ``out_dir`` and were made from
     the same scene, reference, probes, budget, device and seed."""
     scene = load_scene(scene) if isinstance(scene, str) else scene
@@ -370,8 +343,9 @@ def is_up_to_date(scene: Scene | str, reference_path: Path, probes_path: Path | 
         recorded = io.open_dataset(reconstruction).attrs.get("settings_sha256")
     except BadInput:
         return False
-    wanted = settings_hash(training_settings(scene, Path(reference_path), probes_path,
-                                             resolve_budget(budget), device, seed, probes))
+    wanted = io.settings_sha256(training_settings(scene, Path(reference_path), probes_path,
+                                                  resolve_budget(budget), device, seed, probes,
+                                                  time_cap_minutes(max_minutes)), compact=False)
     return recorded == wanted
 
 
@@ -463,7 +437,7 @@ def write_checkpoint(state: dict, path: Path, settings: dict, complete: bool = F
         with h5py.File(temporary, "w") as file:
             file.attrs["format"] = CHECKPOINT_FORMAT
             file.attrs["settings_json"] = json.dumps(settings, sort_keys=True)
-            file.attrs["settings_sha256"] = settings_hash(settings)
+            file.attrs["settings_sha256"] = io.settings_sha256(settings, compact=False)
             file.attrs["complete"] = bool(complete)
             file.attrs["written"] = io.now_utc()
             _encode(file.create_group("state"), state)
@@ -499,9 +473,8 @@ def read_checkpoint(path: Path) -> tuple[dict, dict]:
 
 
 def load_model(path: Path, scene: Scene) -> GranularPINN:
-    """The trained network from a model.h5, with the network options (log temperature,
-    mirror symmetry, Fourier features, weight factorisation) its recorded preset chose;
-    a preset recorded without them (older files) is the paper's network."""
+    """The trained network from a model.h5, with the network options (mirror symmetry)
+    its recorded preset chose; a preset recorded without them is the paper's network."""
     state, attrs = read_checkpoint(path)
     preset = json.loads(attrs.get("settings_json") or "{}").get("preset", {})
     model = GranularPINN.for_scene(scene, **recorded_network_options(preset))
@@ -527,6 +500,7 @@ def run_train(
     stop_after: int | None = None,
     threads: int | None = None,
     held_out: tuple[np.ndarray, dict[str, np.ndarray]] | None = None,
+    max_minutes: float | None = None,
 ) -> Path:
     """Train and write ``out_dir/model.h5`` and ``out_dir/reconstruction.nc``; returns
     the reconstruction's path. ``probes`` names the probe set (and is the strategy used
@@ -534,7 +508,9 @@ def run_train(
     steps, leaving a resumable checkpoint; ``threads``: see :func:`pick_threads`;
     ``held_out``: (points (n, 2), {quantity: measured}) of probes kept out of training,
     whose L2 relative error the monitor records beside the full-field one
-    (``held_out_<quantity>``; it only reads the network, so training is unchanged)."""
+    (``held_out_<quantity>``; it only reads the network, so training is unchanged);
+    ``max_minutes``: the user's time cap (:func:`time_cap_minutes`), part of the key, so a
+    capped run is never up to date for the uncapped command."""
     scene = load_scene(scene) if isinstance(scene, str) else scene
     threads = pick_threads(threads)
     torch.set_num_threads(threads)
@@ -554,14 +530,11 @@ def run_train(
     noise = probe_noise(probe_data, probes_origin)
     budget = budget_for(budget, probes_path, probes)
 
-    settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes)
-    digest = settings_hash(settings)
+    cap = time_cap_minutes(max_minutes)
+    settings = training_settings(scene, reference_path, probes_path, budget, device, seed, probes, cap)
+    # json's default separators: the key every committed run records (io.settings_sha256)
+    digest = io.settings_sha256(settings, compact=False)
     model_path = out_dir / MODEL_FILE
-    guard = wall_guard(budget)  # after the key, which keeps the budget's own (wall_guard)
-    if guard != budget.max_wall_s:
-        print(f"pipeline: wall-time guard {_seconds(guard)} (${WALL_GUARD_VARIABLE}) instead of the budget's "
-              f"{_seconds(budget.max_wall_s)}", file=sys.stderr)
-        budget = dataclasses.replace(budget, max_wall_s=guard)
 
     collocation = collocation_points(reference)
     shape = (reference.sizes[io.Z], reference.sizes[io.X])
@@ -572,7 +545,7 @@ def run_train(
     preset = dataclasses.replace(PRESETS[budget.preset], mirror=settings["preset"]["mirror"])
     if "mirror_note" in settings:
         print(f"pipeline: {settings['mirror_note']}", file=sys.stderr)
-    model = build_model(scene, preset, probe_values[:, 3], generator=generator).to(torch_device)
+    model = build_model(scene, preset, generator=generator).to(torch_device)
 
     state = None
     if resume and model_path.is_file():
@@ -591,8 +564,6 @@ def run_train(
         write_checkpoint(training_state, model_path, settings, complete=complete)
 
     if held_out is not None:
-        from pipeline.validation import relative_rms
-
         held_points = torch.as_tensor(held_out[0], dtype=torch.float64, device=torch_device)
 
     def monitor(network: GranularPINN) -> dict[str, float]:
@@ -600,12 +571,15 @@ def run_train(
         if held_out is not None:
             predicted = predict(network, held_points)
             for name, measured in held_out[1].items():
-                error = relative_rms(predicted[name], measured)
-                numbers[f"held_out_{name}"] = float("nan") if error is None else error
+                # the L2 of SPEC section 5 over the held-out probes (float64 both), undefined
+                # where they all measure 0; validation.relative_rms is the same figure
+                numbers[f"held_out_{name}"] = (l2_relative_error(predicted[name], measured) if np.any(measured)
+                                               else float("nan"))
         return numbers
 
     result = train(model, problem, budget, seed=seed, state=state, checkpoint=checkpoint,
-                   monitor=monitor, progress=progress, stop_after=stop_after, label=str(out_dir))
+                   monitor=monitor, progress=progress, stop_after=stop_after,
+                   max_wall_s=None if cap is None else 60.0 * cap, label=str(out_dir))
 
     fields = reconstructed_fields(model, problem.collocation, shape, scene)
     errors = {name: result.state["history"]["monitor"][f"l2_{name}"][-1] for name in io.SCORED}
@@ -628,6 +602,7 @@ def run_train(
             "iterations": int(result.iterations),
             "iterations_planned": int(budget.iterations),
             "complete": int(result.iterations >= budget.iterations),
+            **({"max_minutes": float(cap)} if cap is not None else {}),
             "wall_s": float(result.wall_s),
             "seed": int(seed),
             "device": device,

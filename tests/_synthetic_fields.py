@@ -112,11 +112,13 @@ class FakeStages:
         with netCDF4.Dataset(path) as handle:
             return getattr(handle, "fake_scene_sha256", None) == scene.content_hash
 
-    def _train_key(self, case, budget, seed=0):
-        return io.settings_sha256(reference=io.file_sha256(case.reference_path),
-                                  probes=io.file_sha256(case.probes_path), budget=budget, seed=seed)
+    def _train_key(self, case, budget, seed=0, max_minutes=None):
+        capped = {} if max_minutes is None else {"max_minutes": max_minutes}
+        return io.settings_sha256(dict(reference=io.file_sha256(case.reference_path),
+                                       probes=io.file_sha256(case.probes_path), budget=budget, seed=seed, **capped))
 
-    def run_train(self, case, budget, device, resume, progress, seed=0):
+    def run_train(self, case, budget, device, resume, progress, seed=0, max_minutes=None):
+        """A capped run (``max_minutes``) stops at half of ``self.steps`` and records its cap."""
         import h5py
 
         self.train_calls += 1
@@ -126,8 +128,10 @@ class FakeStages:
             raise KeyboardInterrupt
         reference = io.read_field(case.reference_path)
         reconstruction = perturbed(reference)
-        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget, seed),
-                                     "iterations": self.steps})
+        reconstruction.attrs.update({"budget": budget, "fake_key": self._train_key(case, budget, seed, max_minutes),
+                                     "iterations": self.steps if max_minutes is None else self.steps // 2})
+        if max_minutes is not None:
+            reconstruction.attrs["max_minutes"] = float(max_minutes)
         io.write_atomic(reconstruction, case.reconstruction_path)
         with h5py.File(case.model_path, "w") as handle:
             history = handle.create_group("history")
@@ -149,12 +153,12 @@ class FakeStages:
         with netCDF4.Dataset(case.reconstruction_path) as handle:
             return getattr(handle, "fake_key", None)
 
-    def train_is_up_to_date(self, case, budget, device, seed=0):
+    def train_is_up_to_date(self, case, budget, device, seed=0, max_minutes=None):
         import netCDF4
 
         self.checks += 1
         with netCDF4.Dataset(case.reconstruction_path) as handle:
-            return getattr(handle, "fake_key", None) == self._train_key(case, budget, seed)
+            return getattr(handle, "fake_key", None) == self._train_key(case, budget, seed, max_minutes)
 
     def install(self, monkeypatch):
         from pipeline import stages

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cfd.scene import load_scene
-from pipeline import ablation
+from experiments import ablation
 
 
 def row(method, heldout, l2):
@@ -25,7 +25,7 @@ def test_verdict_follows_the_held_out_errors_against_the_full_field(tmp_path):
             row("fast+c", 0.105, 0.05)]   # within the 10 % margin
     ablation.verdicts(rows)
     assert [r["verdict"] for r in rows] == ["baseline", "hurts (+20 %)", "helps (-20 %)", "no clear change (+5 %)"]
-    csv_path, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10,
+    csv_path, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m experiments.ablation", 10,
                                               "heights8", 0)
     with open(csv_path) as stream:
         read = list(csv.DictReader(stream))
@@ -59,7 +59,7 @@ def test_a_noisy_ablation_is_judged_with_the_probe_noise_taken_out(tmp_path):
     assert rows[1]["verdict"].startswith("helps (-5")
     assert rows[2]["verdict"] == "below the probe noise (raw -8 %)"
     assert "heldout_noise_z" not in rows[1]   # no held-out predictions: nothing to pair
-    _, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", 0,
+    _, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m experiments.ablation", 10, "heights8", 0,
                                        "noise", noise)
     assert "decided by `heldout_above_noise` only" in md_path.read_text()
     text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
@@ -99,7 +99,7 @@ def test_a_noisy_verdict_stands_only_where_the_probes_resolve_the_change(tmp_pat
     assert all(abs(value) < ablation.NOISE_Z for value in z_b.values())
     assert rows[1]["verdict"].startswith("helps (below the probe noise, raw")   # better than the noise shows
     assert rows[2]["verdict"] == "not resolved by the noisy probes (-15 %)"
-    csv_path, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10,
+    csv_path, md_path = ablation.write_tables(rows, tmp_path, "toy", "python -m experiments.ablation", 10,
                                               "heights8", 0, "noise", noise)
     table = ablation.read_table(csv_path)
     assert table["fast+a"]["heldout_noise_z"] == ablation.z_text(z_a)
@@ -121,12 +121,12 @@ def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):
     for seed, rows in ((0, [row("fast", 0.10, 0.05), row("fast+a", 0.05, 0.05), row("fast+b", 0.10, 0.01)]),
                        (1, [row("fast", 0.40, 0.05), row("fast+a", 0.20, 0.05)])):
         ablation.verdicts(rows)
-        ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", seed)
+        ablation.write_tables(rows, tmp_path, "toy", "python -m experiments.ablation", 10, "heights8", seed)
     values = {0: [row("fast", 0.30, 0.05), row("fast+lr1e-2", 0.15, 0.05), row("fast+lr3e-2", 0.10, 0.05)],
               1: [row("fast", 0.30, 0.05), row("fast+lr3e-2", 0.36, 0.05)]}
     for seed, rows in values.items():
         ablation.verdicts(rows)
-        ablation.write_tables(rows, tmp_path, "toy", "python -m pipeline.ablation", 10, "heights8", seed, "values")
+        ablation.write_tables(rows, tmp_path, "toy", "python -m experiments.ablation", 10, "heights8", seed, "values")
     text = ablation.summarise(tmp_path, "toy", tmp_path / "ablation_pipe.md").read_text()
     values_part, methods_part = text.split("## The methods")
     assert "| fast+lr1e-2 |" in values_part and "helps (-50 %)" in values_part
@@ -141,7 +141,7 @@ def test_the_summary_judges_each_row_over_the_splits_that_measured_it(tmp_path):
 
 
 def test_rows_are_the_base_then_the_base_with_each_method():
-    from pipeline.ablation import variant_list
+    from experiments.ablation import variant_list
 
     assert variant_list("", "soap,rad", ["soap+lbfgs64"]) == [(), ("soap",), ("rad",), ("soap", "lbfgs64")]
     assert variant_list("lbfgs64", "lr3e-2,soap", []) == [("lbfgs64",), ("lbfgs64", "lr3e-2"), ("lbfgs64", "soap")]
@@ -153,7 +153,7 @@ def test_the_summary_keeps_each_scene_its_own_tables(tmp_path):
     for scene, held in (("toy", 0.1), ("toy_big", 0.2)):
         rows = [row("fast", held, 0.05), row("fast+a", held / 2, 0.05)]
         ablation.verdicts(rows)
-        ablation.write_tables(rows, tmp_path, scene, "python -m pipeline.ablation", 10, "heights8", 0)
+        ablation.write_tables(rows, tmp_path, scene, "python -m experiments.ablation", 10, "heights8", 0)
     assert set(ablation.split_tables(tmp_path, "toy")) == {"", "big"}   # read alone, ambiguous
     assert set(ablation.split_tables(tmp_path, "toy", ("toy", "toy_big"))) == {""}
     text = ablation.summarise(tmp_path, ("toy", "toy_big"), tmp_path / "ablation_pipe.md").read_text()
@@ -165,9 +165,10 @@ def test_the_data_weight_variants_end_the_sigmoid_lower_by_hand():
     """wmin0.1: w_data = 0.1 + 0.6 / (1 + e^(10 (k/K - 0.5))): 0.7 - 0.6 / (1 + e^5) = 0.6960
     at the start, 0.4 halfway, 0.1 + 0.6 / (1 + e^5) = 0.1040 at the end; the rest of
     the recipe as it was."""
-    from pinn.training import variant_preset
+    from pinn.recipes import variant_preset
 
-    base, low = variant_preset("fast", ("lbfgs64", "soap")), variant_preset("fast", ("lbfgs64", "soap", "wmin0.1"))
+    base = variant_preset("fast", ("lbfgs64", "soap"))
+    low = variant_preset("fast", ("lbfgs64", "soap", "wmin0.1"), ablation.SETTING_VARIANTS)
     assert [round(low.weight.data_weight(k, 100), 4) for k in (0, 50, 100)] == [0.6960, 0.4, 0.1040]
     assert round(base.weight.data_weight(100, 100), 4) == 0.3027  # 0.3 + 0.4 / (1 + e^5)
     assert dataclasses.replace(low, name=base.name, weight=base.weight) == base
@@ -194,7 +195,7 @@ def test_a_noisy_ablation_row_samples_noisy_probes_in_its_own_tree(tmp_path, mon
 def test_rows_of_one_method_at_two_lengths_have_their_own_directories():
     """Two ablations of the same methods at different --iterations in one --out must not
     retrain each other's row in place; the default length keeps the plain name."""
-    from pinn.training import BUDGETS
+    from pinn.recipes import BUDGETS
 
     default = BUDGETS["default"].iterations
     assert ablation.row_name("fast+soap", default, 0, 0.0) == "fast+soap"

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from _synthetic_fields import mfix_style
-from pinn import training
+from pinn import recipes, training
 from pipeline import io
 from pipeline.cli import main
 
@@ -32,7 +32,7 @@ def pipe_tiny_run(tmp_path_factory):
     reference renamed MFIX-style and given back with --reference."""
     root = tmp_path_factory.mktemp("cf")
     patch = pytest.MonkeyPatch()
-    patch.setitem(training.BUDGETS, "test", training.Budget(
+    patch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     try:
         assert main(["run", "all", "--scene", "pipe_tiny", "--out", str(root / "own"), "--budget", "test"]) == 0
@@ -62,3 +62,25 @@ def test_the_checker_sees_a_fill_value_on_a_coordinate(pipe_tiny_run, tmp_path):
     bad = tmp_path / "bad.nc"
     dataset.to_netcdf(bad)
     assert any("_FillValue" in message for message in cf_errors(bad, tmp_path))
+
+
+def test_the_fine_field_passes_the_cf_checker(pipe_tiny_run, tmp_path):
+    """The averaged fine field (pipeline/fine.py), made here from the real pipe_tiny
+    reference refined twice, and the committed one of ``pipe`` where it is present."""
+    import numpy as np
+    from pathlib import Path
+
+    from cfd.scene import load_scene
+    from pipeline import fine
+
+    scene = load_scene("pipe_tiny")
+    reference = io.read_field(pipe_tiny_run / "own" / "reference" / "pipe_tiny.nc")
+    rung = fine.fine_scene(scene)
+    primary = {name: np.repeat(np.repeat(reference[name].values, 2, axis=0), 2, axis=1) for name in io.PRIMARY}
+    dataset = io.field_dataset(rung.x_centres, rung.z_centres, io.add_derived(primary, scene.material),
+                               title="fine", source="tests", history="refined", attrs=io.scene_attributes(rung))
+    source = io.write_atomic(dataset, tmp_path / "rung.nc")
+    made = io.write_atomic(fine.averaged(io.read_field(source), scene, source), tmp_path / "pipe_tiny_fine.nc")
+    committed = Path(__file__).resolve().parents[1] / "results" / "reference" / "pipe_fine.nc"
+    for path in [made] + ([committed] if committed.is_file() else []):
+        assert cf_errors(path, tmp_path) == [], path

@@ -86,3 +86,16 @@ def test_a_checkpoint_of_an_older_solver_is_not_resumed_but_started_over(tmp_pat
         with h5py.File(checkpoint, "r+") as store:
             store.attrs[cfd_stage.SOLVER_VERSION_ATTR] = "0"
         cfd_stage.load_checkpoint(scene, checkpoint)
+
+
+def test_the_bench_tolerance_scene_differs_from_its_base_in_linear_tolerance_alone():
+    """``bench cfd``'s second pipe_coarse run: parsed from the scene's TOML text with
+    the one setting added (or, where the text has it, replaced), everything else equal."""
+    base = load_scene(cfd_stage.TOLERANCE_BENCH_SCENE)
+    loose = cfd_stage.linear_tolerance_scene(base, cfd_stage.LOOSE_LINEAR_TOLERANCE)
+    assert loose.solver.linear_tolerance == 1.0e-6 != base.solver.linear_tolerance
+    assert loose == dataclasses.replace(base, solver=dataclasses.replace(base.solver, linear_tolerance=1.0e-6))
+    assert loose.content_hash != base.content_hash
+    again = cfd_stage.linear_tolerance_scene(loose, 1.0e-8)
+    assert again.solver.linear_tolerance == 1.0e-8
+    assert again.source_text.count("linear_tolerance") == 1

@@ -89,9 +89,78 @@ def test_check_residual_json_is_one_line_of_the_spec_form(tmp_path, capsys):
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1
     figures = json.loads(out[0])
-    assert set(figures) == {"developed", "whole", "developed_from_z"}
+    assert list(figures) == ["developed", "whole", "developed_from_z", "bands"]
     assert set(figures["developed"]) == {"mass", "momentum_x", "momentum_z", "energy"}
+    assert set(figures["whole"]) == {"mass", "momentum_x", "momentum_z", "energy"}
     assert figures["developed"]["momentum_z"] == pytest.approx(0.5, rel=1e-9)
+    assert figures["developed_from_z"] == pytest.approx(0.15)
+    assert len(figures["bands"]) == 8
+    for band in figures["bands"]:
+        assert list(band) == ["z_from", "z_to", "mass", "momentum_x", "momentum_z", "energy"]
+        # r_z = 1/2 over any region (test_a_manufactured_linear_field_by_hand)
+        assert band["momentum_z"] == pytest.approx(0.5, rel=1e-9)
+    assert figures["bands"][0]["z_from"] == 0.0 and figures["bands"][-1]["z_to"] == pytest.approx(0.84)
+    assert main(["check", str(path), "--residual", "--json", "--bands", "3"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["bands"]) == 3
+
+
+def _band_figures(fields, scene=SCENE, bands=8):
+    x, z = _grid()
+    return field_consistency(x, z, fields, scene, bands=bands)["bands"]
+
+
+def _inside_band(index, bands=8):
+    """The rows of band ``index`` three or more from its edges: a change there reaches
+    (two-row stencils) no cell of another band."""
+    from pinn.consistency import z_bands
+
+    rows = np.flatnonzero(z_bands(_grid()[1], bands)[index][2])
+    return slice(rows[0] + 3, rows[-1] - 2)
+
+
+def test_a_field_broken_in_one_band_reads_a_residual_in_that_band_alone():
+    """A uniform flow of elastic particles solves the equations exactly (round-off);
+    a dense blob of eps_s carried by it inside band 5 breaks mass there alone (its
+    only term, u_z d(rho eps)/dz, unbalanced: r = 1), and the x-momentum, whose only
+    terms are the blob's pressure gradient and stresses."""
+    fields = _uniform()
+    x, z = _grid()
+    blob = np.exp(-((x[None, :] / 0.02) ** 2) - ((z[:, None] - z[_inside_band(5)].mean()) / 0.01) ** 2)
+    fields["eps_s"][_inside_band(5)] += (0.1 * blob)[_inside_band(5)]
+    for index, band in enumerate(_band_figures(fields, _elastic(SCENE))):
+        if index == 5:
+            assert band["mass"] == pytest.approx(1.0, rel=1e-9) and band["momentum_x"] > 0.1, band
+        else:
+            assert max(band[equation] for equation in ("mass", "momentum_x", "momentum_z", "energy")) < 1e-5, \
+                (index, band)
+
+
+def test_perturbing_a_field_in_one_band_changes_that_band_alone():
+    """The synthetic pipe-like field, theta_s raised 20 % inside band 2: the figures of
+    every other band are the same to the last bit."""
+    from _synthetic_fields import synthetic_fields
+
+    x, z = _grid()
+    fields = synthetic_fields(x, z)
+    before = _band_figures(fields)
+    fields["theta_s"][_inside_band(2)] *= 1.2
+    after = _band_figures(fields)
+    for index, (old, new) in enumerate(zip(before, after)):
+        for equation in ("mass", "momentum_x", "momentum_z", "energy"):
+            if index != 2:
+                assert new[equation] == old[equation], (index, equation)
+        assert (new["z_from"], new["z_to"]) == (old["z_from"], old["z_to"])
+    assert after[2]["momentum_z"] != before[2]["momentum_z"] and after[2]["energy"] != before[2]["energy"]
+
+
+def test_check_residual_prints_the_band_table(tmp_path, capsys):
+    path = _write(tmp_path, _uniform())
+    assert main(["check", str(path), "--residual", "--bands", "4"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    table = out[out.index(next(line for line in out if "per z-band" in line)) + 2:]
+    assert [line.split()[:3] for line in table[:4]] == [["0", "-", "0.21"], ["0.21", "-", "0.42"],
+                                                       ["0.42", "-", "0.63"], ["0.63", "-", "0.84"]]
+    assert table[0].split()[-1] != "developed" and table[1].split()[-1] == "developed"
 
 
 def test_check_residual_takes_the_scene_the_file_records(tmp_path, capsys):
@@ -127,10 +196,14 @@ def test_residual_maps_are_what_the_figures_summarise(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--json"], "--json, --developed-from and --plot go with --residual"),
-    (["--plot", "maps.png"], "--json, --developed-from and --plot go with --residual"),
+    (["--json"], "--json, --developed-from, --bands and --plot go with --residual"),
+    (["--plot", "maps.png"], "--json, --developed-from, --bands and --plot go with --residual"),
+    (["--bands", "4"], "--json, --developed-from, --bands and --plot go with --residual"),
     (["--residual", "--plot", "maps.pdf"], "--plot maps.pdf: the residual map is written as PNG"),
     (["--residual", "--developed-from", "5.0"], "--developed-from 5.0: must lie inside"),
+    (["--residual", "--bands", "0"], "--bands 0: the number of z-bands must be 1 or more"),
+    (["--residual", "--bands", "-2"], "--bands -2: the number of z-bands must be 1 or more"),
+    (["--residual", "--bands", "100"], "--bands 100: 100 bands: the band z in"),
 ])
 def test_check_residual_bad_arguments_are_one_line(tmp_path, capsys, extra, message):
     path = _write(tmp_path, _uniform())

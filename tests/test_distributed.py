@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from _synthetic_fields import FakeStages, keep_only_what_git_keeps_of_noisy_runs
+from pinn import recipes
 from pipeline import stages, studies
 from pipeline.cli import build_parser, main
 
@@ -29,9 +30,9 @@ def forked_workers(monkeypatch):
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
     monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
     monkeypatch.setenv("GRANULAR_PINN_THREADS", "1")
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=12, checkpoint_every=6, monitor_seconds=1e9, log_every=6))
-    monkeypatch.setitem(training.BUDGETS, "slow_test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "slow_test", recipes.Budget(
         "slow_test", "fast", iterations=1500, checkpoint_every=20, monitor_seconds=1e9, log_every=20))
     # A child forked while a thread here writes a log record to a stream inherits that
     # stream's lock held and waits on it forever at its own first record ("Start worker

@@ -92,7 +92,8 @@ def test_the_report_sets_the_scores_beside_the_papers(tmp_path, monkeypatch, cap
     text = (out / "pipe_tiny" / "report.md").read_text()
     assert "## `heights8`" in text and "## `random640`" in text
     scores = json.loads((out / "pipe_tiny" / "heights8" / "scores.json").read_text())
-    assert f"| `u_z` | {scores['full_field']['u_z']:.2e} | 1.10e-02 |" in text
+    assert (f"| `u_z` | {scores['full_field']['u_z']:.2e} | {scores['baseline']['full_field']['u_z']:.2e} "
+            f"| 1.10e-02 |") in text
     assert "| `theta_s` |" in text and "3.70e-02" in text and "2.40e-02" in text
     assert "6.9e-03 .. 4.5e-03" in text and "1.2e-01 .. 6.0e-02" in text
     for name, _ in report.FIGURE_CAPTIONS:

@@ -196,3 +196,14 @@ def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
     io.write_bytes_atomic(b"{}\n", tmp_path / "scores.json")
     assert not orphan.exists() and alive.exists() and other.exists()
     assert (tmp_path / "scores.json").read_bytes() == b"{}\n"
+
+
+def test_the_settings_keys_keep_their_canonical_forms():
+    """Every committed output records one of these keys, so neither form may drift: the
+    stages' compact JSON, and the training's json default separators (", ", ": ")."""
+    parts = {"stage": "sample", "seed": 1, "noise": 0.05, "files": ["ab", None]}
+    # sha256 of {"files":["ab",null],"noise":0.05,"seed":1,"stage":"sample"}
+    assert io.settings_sha256(parts) == "3a4f6ce9d9b87174a9b781fa27bc3788c7b399ec89d3561c1545b45cfdf4f194"
+    # sha256 of {"files": ["ab", null], "noise": 0.05, "seed": 1, "stage": "sample"}
+    assert io.settings_sha256(parts, compact=False) == (
+        "0a8afbfd3d34adf826d899c9e3ec1d81f519066b6b5476e7e32e5e4fe0dad218")

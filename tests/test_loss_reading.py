@@ -1,4 +1,4 @@
-"""The loss reading of trained networks (pipeline.loss_reading): its bands, its
+"""The loss reading of trained networks (experiments.loss_reading): its bands, its
 chunked physics against the training's own loss over all points at once, and a clear
 error for a missing input."""
 
@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from cfd.scene import load_scene
-from pinn.training import PRESETS, TrainingProblem, build_model, physics_losses
-from pipeline import loss_reading
+from pinn.recipes import PRESETS
+from pinn.losses import TrainingProblem, physics_losses
+from pinn.training import build_model
+from experiments import loss_reading
 
 
 def grid_points(scene):

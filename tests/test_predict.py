@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from _synthetic_fields import FakeStages
+from pinn import recipes
 from pipeline import io, stages
 from pipeline.cli import main
 from pipeline.predict import load_field
@@ -20,7 +21,7 @@ def trained(tmp_path_factory):
     fakes = FakeStages()
     patch.setattr(stages, "run_cfd", fakes.run_cfd)
     patch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
-    patch.setitem(training.BUDGETS, "test", training.Budget(
+    patch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     try:
         assert main(["run", "all", "--scene", "pipe_tiny", "--out", str(root), "--budget", "test", "--quiet"]) == 0

@@ -1,4 +1,4 @@
-"""The row-start diagnostic's pseudo-probes (pipeline.row_starts): the rows interpolated
+"""The row-start diagnostic's pseudo-probes (experiments.row_starts): the rows interpolated
 linearly in z pass through the rows and reproduce any field linear in z between them;
 layouts that are not rows are refused by name."""
 
@@ -7,7 +7,7 @@ import pytest
 import xarray as xr
 
 from cfd.errors import BadInput
-from pipeline import row_starts
+from experiments import row_starts
 
 UNITS = {"x": "m", "z": "m", "u_x": "m s-1", "u_z": "m s-1", "eps_s": "1", "theta_s": "m2 s-2"}
 

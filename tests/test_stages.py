@@ -15,7 +15,8 @@ import pytest
 
 from _synthetic_fields import FakeStages, keep_only_what_git_keeps_of_noisy_runs, mfix_style, synthetic_reference
 from cfd.scene import load_scene
-from pinn.training import BUDGETS
+from pinn import recipes
+from pinn.recipes import BUDGETS
 from pipeline import figures, io, stages
 from pipeline.cli import main
 from pipeline.report import code_commit, code_state
@@ -415,52 +416,41 @@ def test_sparsity_noise_summary_gives_the_median_over_seeds_per_strategy_and_noi
     assert (tmp_path / "sparsity.png").read_bytes().startswith(b"\x89PNG")
 
 
-def test_a_study_warns_when_the_budgets_wall_guard_cut_a_training_short(tmp_path, monkeypatch):
-    from pipeline.studies import trained_steps
+def test_a_capped_run_records_its_cap_and_is_never_up_to_date_for_the_uncapped_command(tmp_path, fakes,
+                                                                                        fast_figures, capsys):
+    """--max-minutes caps a training on purpose: its scores and report say so; the same
+    capped command is up to date after it, the uncapped one trains again."""
+    out = ["--out", str(tmp_path / "results")]
+    assert main(["run", "all", *TINY, *out, "--max-minutes", "5"]) == 0
+    run_dir = tmp_path / "results" / "pipe_tiny" / "heights8"
+    capped = json.loads((run_dir / "scores.json").read_text())["capped"]
+    assert capped["max_minutes"] == 5.0 and capped["iterations"] == fakes.steps // 2
+    assert "by --max-minutes 5" in (tmp_path / "results" / "pipe_tiny" / "report.md").read_text()
+    assert json.loads((run_dir / "run.json").read_text())["stages"]["train"]["max_minutes"] == 5.0
+    capsys.readouterr()
+    code, text = _run(["run", "all", *TINY, *out, "--max-minutes", "5"], capsys)
+    assert code == 0 and "train     up to date" in text and fakes.train_calls == 1
+    code, text = _run(["run", "all", *TINY, *out], capsys)
+    assert code == 0 and "train     running" in text and fakes.train_calls == 2
+    assert "capped" not in json.loads((run_dir / "scores.json").read_text())
+    assert _run(["run", "all", *TINY, *out, "--max-minutes", "0"], capsys)[0] == 2
 
-    monkeypatch.delenv("GRANULAR_PINN_WALL_GUARD_S", raising=False)
+
+def test_a_study_warns_when_a_time_cap_cut_a_training_short(tmp_path, monkeypatch):
+    from pipeline.studies import trained_steps
 
     case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights2").with_variant(1, 0.01)
     case.run_dir.mkdir(parents=True)
-    steps, guard = DEFAULT.iterations, DEFAULT.max_wall_s
-    case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": guard + 0.4}))
+    steps = DEFAULT.iterations
+    reference = synthetic_reference(load_scene("pipe_tiny"))
+    reference.attrs["max_minutes"] = 17.0
+    io.write_atomic(reference, case.reconstruction_path)
+    case.scores_path.write_text(json.dumps({"iterations": 11779, "wall_s": 1020.4}))
     text = trained_steps(case, "default")
-    assert text.startswith(f" (11779 steps, {guard + 0.4:.0f} s of training) SHORT: the budget's {guard:g} s guard "
-                           f"stopped it at 11779 of {steps} steps") and str(case.run_dir) in text
+    assert text.startswith(f" (11779 steps, 1020 s of training) SHORT: a time cap of 17 min stopped it at 11779 "
+                           f"of {steps} steps") and "rerun without --max-minutes" in text
     case.scores_path.write_text(json.dumps({"iterations": steps, "wall_s": 612.0}))
     assert trained_steps(case, "default") == f" ({steps} steps, 612 s of training)"
-    # a machine's own guard is named as such, and the advice says how to lengthen it
-    monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "1500")
-    case.scores_path.write_text(json.dumps({"iterations": 11100, "wall_s": 1500.2}))
-    text = trained_steps(case, "default")
-    assert f"SHORT: $GRANULAR_PINN_WALL_GUARD_S's 1500 s guard stopped it at 11100 of {steps} steps" in text
-    assert "or with a longer $GRANULAR_PINN_WALL_GUARD_S" in text
-
-
-def test_a_short_runs_warning_names_the_guard_its_own_record_names(tmp_path, monkeypatch):
-    """A run stopped under the budget's guard, read back on a machine whose own guard is
-    2400 s, is named by the guard its model.h5 recorded, not by today's setting."""
-    from pipeline.studies import recorded_wall_limit, trained_steps
-    from pipeline.train_stage import write_checkpoint
-
-    monkeypatch.setenv("GRANULAR_PINN_WALL_GUARD_S", "2400")
-    case = stages.Case(load_scene("pipe_tiny"), tmp_path, "heights4").with_variant(2, 0.01)
-    case.run_dir.mkdir(parents=True)
-    steps, guard = DEFAULT.iterations, DEFAULT.max_wall_s
-    case.scores_path.write_text(json.dumps({"iterations": 23917, "wall_s": guard + 0.1}))
-    assert recorded_wall_limit(case) is None  # no model.h5: today's guard, which did not fire
-    assert f"SHORT: it stopped at 23917 of {steps} steps" in trained_steps(case, "default")
-    events = {"step": [23917], "restored_to": [23917], "learning_rate_factor": [1.0],
-              "reason": [f"wall-time limit {guard:g} s reached"]}
-    write_checkpoint({"history": {"events": events}}, case.model_path, {})
-    assert recorded_wall_limit(case) == guard
-    assert (f"SHORT: the budget's {guard:g} s guard stopped it at 23917 of {steps} steps"
-            in trained_steps(case, "default"))
-    events = {"step": [9000, 23000], "restored_to": [8000, 23000], "learning_rate_factor": [0.5, 1.0],
-              "reason": ["loss spike: restored", "wall-time limit 2400 s reached"]}
-    write_checkpoint({"history": {"events": events}}, case.model_path, {})
-    case.scores_path.write_text(json.dumps({"iterations": 23000, "wall_s": 2400.3}))
-    assert "SHORT: $GRANULAR_PINN_WALL_GUARD_S's 2400 s guard stopped it at 23000" in trained_steps(case, "default")
 
 
 def test_study_sparsity_tabulate_only_reads_what_is_scored_and_names_the_rest(tmp_path, fakes, fast_figures,
@@ -564,7 +554,7 @@ def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, c
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
     monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "paper", iterations=6, checkpoint_every=10, monitor_seconds=0.0, log_every=2))
     results = tmp_path / "results"
     args = ["study", "cost", *TINY, "--out", str(results), "--budgets", "test", "--engines", "autograd,jets"]
@@ -619,7 +609,7 @@ def test_run_all_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
     monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=20, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     out = [*TINY, "--out", str(tmp_path / "results"), "--budget", "test"]
     assert main(["run", "all", *out]) == 0
@@ -655,7 +645,7 @@ def test_run_all_on_the_real_pipe_reference_renamed_and_regridded_mfix_style(tmp
     real training stage (a few iterations) and the real score, figures and report."""
     from pinn import training
 
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     pipe = io.read_field(PIPE_REFERENCE)
     coarse = load_scene("pipe_tiny")
@@ -680,7 +670,7 @@ def test_the_real_pipe_tiny_reference_through_real_training(tmp_path, monkeypatc
     training stage for a few iterations, score, figures and report."""
     from pinn import training
 
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     out = ["--scene", "pipe_tiny", "--out", str(tmp_path / "results"), "--budget", "test"]
     assert main(["run", "all", *out, "--reference", str(REPO_REFERENCE)]) == 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -13,10 +14,13 @@ import pytest
 import torch
 import xarray as xr
 
+from pinn import recipes
 from cfd.errors import BadInput
 from cfd.scene import load_scene
 from pinn.network import GranularPINN
-from pinn.training import Budget, TrainingProblem, make_optimizer, PRESETS, train
+from pinn.recipes import Budget, PRESETS
+from pinn.losses import TrainingProblem
+from pinn.training import make_optimizer, train
 from pipeline import io, train_stage
 
 SCENE = load_scene("pipe_tiny")
@@ -28,8 +32,8 @@ def test_preset(monkeypatch):
     """The fast recipe without its data warm-up, so that a few steps exercise the physics."""
     from pinn import training
 
-    monkeypatch.setitem(training.PRESETS, "test_fast",
-                        dataclasses.replace(training.PRESETS["fast"], data_warmup=0, warmup=5))
+    monkeypatch.setitem(recipes.PRESETS, "test_fast",
+                        dataclasses.replace(recipes.PRESETS["fast"], data_warmup=0, warmup=5))
 
 
 def synthetic_reference(path):
@@ -70,7 +74,10 @@ def test_checkpoint_round_trip_without_pickle(tmp_path):
     settings = {"stage": "test", "seed": 0}
     path = train_stage.write_checkpoint(state, tmp_path / "model.h5", settings, complete=True)
     loaded, attrs = train_stage.read_checkpoint(path)
-    assert attrs["complete"] and attrs["settings_sha256"] == train_stage.settings_hash(settings)
+    # the training key is sha256 of json.dumps(sort_keys=True) with its default separators,
+    # the form every committed run records
+    legacy = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+    assert attrs["complete"] and attrs["settings_sha256"] == legacy == io.settings_sha256(settings, compact=False)
     for key, tensor in state["model"].items():
         assert torch.equal(loaded["model"][key], tensor) and loaded["model"][key].dtype == tensor.dtype
     assert torch.equal(loaded["generator"], state["generator"])
@@ -206,7 +213,7 @@ def test_cuda_without_a_gpu_says_so(reference, tmp_path):
 def test_checkpoint_round_trip_of_the_lbfgs_polish(tmp_path, monkeypatch):
     from pinn import training
 
-    monkeypatch.setitem(training.PRESETS, "polish", training.Preset("polish", 1e-3, batch_size=30,
+    monkeypatch.setitem(recipes.PRESETS, "polish", recipes.Preset("polish", 1e-3, batch_size=30,
                                                                     polish_iterations=3))
     model = GranularPINN.for_scene(SCENE, generator=torch.Generator().manual_seed(0), hidden_layers=2,
                                    hidden_width=8).double()
@@ -272,8 +279,8 @@ def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
     if not reference_path.is_file():
         pytest.skip("results/reference/pipe.nc not built")
     scene = load_scene("pipe")
-    budget = dataclasses.replace(training.BUDGETS["default"], name="mirrored", preset="balanced")
-    assert training.PRESETS[budget.preset].mirror
+    budget = dataclasses.replace(recipes.BUDGETS["default"], name="mirrored", preset="fast+mirror")
+    assert recipes.PRESETS[budget.preset].mirror
     reference = io.read_field(reference_path)
     assert mirror_asymmetry(scene, reference)[0] < 1e-10
     kept = training_settings(scene, reference_path, None, budget, "cpu", 0, "heights8")
@@ -316,34 +323,35 @@ def test_the_probes_stated_noise_is_read_and_a_bad_one_named():
             train_stage.probe_noise(xr.Dataset(attrs={"noise": bad}), "p.nc")
 
 
-def test_the_wall_guard_variable_replaces_the_budgets_guard_and_a_bad_one_is_named(monkeypatch):
-    budget = dataclasses.replace(BUDGET, max_wall_s=1020.0)
+def test_the_time_cap_is_the_users_and_the_old_variable_is_its_alias_and_a_bad_one_is_named(monkeypatch):
     monkeypatch.delenv(train_stage.WALL_GUARD_VARIABLE, raising=False)
-    assert train_stage.wall_guard(budget) == 1020.0
-    for text, guard in (("2400", 2400.0), (" 1.5e3 ", 1500.0), ("none", None), ("None", None)):
+    assert train_stage.time_cap_minutes(None) is None   # a budget alone is its steps
+    assert train_stage.time_cap_minutes(12.5) == 12.5
+    for text, cap in (("2400", 40.0), (" 1.5e3 ", 25.0), ("none", None), ("None", None)):
         monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, text)
-        assert train_stage.wall_guard(budget) == guard
+        assert train_stage.time_cap_minutes(None) == cap
+    assert train_stage.time_cap_minutes(3.0) == 3.0   # --max-minutes wins over the alias
     for text in ("abc", "0", "-60", "inf", "nan"):
         monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, text)
         with pytest.raises(BadInput, match=rf"\$GRANULAR_PINN_WALL_GUARD_S='{text}': expected a positive number"):
-            train_stage.wall_guard(budget)
+            train_stage.time_cap_minutes(None)
+    with pytest.raises(BadInput, match="--max-minutes -1"):
+        train_stage.time_cap_minutes(-1.0)
 
 
-def test_a_wall_guard_from_the_environment_stops_the_run_and_leaves_its_key(reference, tmp_path, monkeypatch,
-                                                                             capsys):
-    """The guard stops a training (recorded as an event, the run short of its steps);
-    the training's key stays the budget's, since a guard that does not fire changes
-    nothing of the result."""
-    monkeypatch.setenv(train_stage.WALL_GUARD_VARIABLE, "1e-9")
+def test_a_time_cap_stops_the_run_records_it_and_changes_its_key(reference, tmp_path, monkeypatch):
+    """--max-minutes stops a training (an event, the run short of its steps, the cap in
+    the reconstruction's attributes) and is part of its key: a capped run is never up to
+    date for the uncapped command."""
+    monkeypatch.delenv(train_stage.WALL_GUARD_VARIABLE, raising=False)
     path = train_stage.run_train(SCENE, reference, None, tmp_path / "run", budget=BUDGET, progress=False,
-                                 threads=1)
-    assert "wall-time guard 1e-09 s ($GRANULAR_PINN_WALL_GUARD_S) instead of the budget's none" in (
-        capsys.readouterr().err)
+                                 threads=1, max_minutes=1e-9)
     attrs = io.open_dataset(path).attrs
-    assert attrs["iterations"] < BUDGET.iterations
+    assert attrs["iterations"] < BUDGET.iterations and attrs["max_minutes"] == 1e-9
     state, _ = train_stage.read_checkpoint(tmp_path / "run" / "model.h5")
-    assert "wall-time limit 1e-09 s reached" in state["history"]["events"]["reason"][0]
-    monkeypatch.delenv(train_stage.WALL_GUARD_VARIABLE)
-    key = train_stage.settings_hash(train_stage.training_settings(SCENE, reference, None, BUDGET, "cpu", 0,
-                                                                  "heights8"))
-    assert attrs["settings_sha256"] == key
+    assert state["history"]["events"]["reason"][0].startswith("--max-minutes: stopped at step")
+    settings = train_stage.training_settings(SCENE, reference, None, BUDGET, "cpu", 0, "heights8")
+    assert attrs["settings_sha256"] == io.settings_sha256({**settings, "max_minutes": 1e-9}, compact=False)
+    assert attrs["settings_sha256"] != io.settings_sha256(settings, compact=False)
+    assert train_stage.is_up_to_date(SCENE, reference, None, tmp_path / "run", BUDGET, max_minutes=1e-9)
+    assert not train_stage.is_up_to_date(SCENE, reference, None, tmp_path / "run", BUDGET)

@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from cfd.scene import load_scene
-from pinn import training
+from pinn import losses, recipes, training, weighting
 from pinn.network import GranularPINN
-from pinn.training import (BUDGETS, PRESETS, Budget, DynamicWeight, TrainingProblem, data_losses,
-                           total_loss, train)
+from pinn.recipes import BUDGETS, Budget, DynamicWeight, PRESETS
+from pinn.losses import TrainingProblem, data_losses, total_loss
+from pinn.training import train
 
 SCENE = load_scene("pipe")
 
@@ -89,17 +90,17 @@ def test_weighted_total_by_hand_and_in_its_limits():
     """Physics terms 1, 2, 3, 4 (sum 10), data 20: w_data = 0.25 gives
     0.75 * 10 + 0.25 * 20 = 12.5; w_data = 1 the data alone, 0 the physics alone."""
     terms = {name: torch.tensor(value) for name, value in
-             zip([*training.PHYSICS_TERMS, "loss_data"], (1.0, 2.0, 3.0, 4.0, 20.0))}
-    assert float(training.weighted_total(terms, 0.25)["loss"]) == 12.5
-    assert float(training.weighted_total(terms, 1.0)["loss"]) == 20.0
-    assert float(training.weighted_total(terms, 0.0)["loss"]) == 10.0
+             zip([*losses.PHYSICS_TERMS, "loss_data"], (1.0, 2.0, 3.0, 4.0, 20.0))}
+    assert float(losses.weighted_total(terms, 0.25)["loss"]) == 12.5
+    assert float(losses.weighted_total(terms, 1.0)["loss"]) == 20.0
+    assert float(losses.weighted_total(terms, 0.0)["loss"]) == 10.0
 
 
 def test_total_loss_is_the_weighted_total_of_the_loss_terms():
     model, problem = small_model(), small_problem()
     terms = total_loss(model, problem, problem.collocation, 0.7)
-    assert set(training.PHYSICS_TERMS) | {"loss_data", "loss"} <= set(terms)
-    assert all(float(terms[name]) > 0.0 for name in training.PHYSICS_TERMS)
+    assert set(losses.PHYSICS_TERMS) | {"loss_data", "loss"} <= set(terms)
+    assert all(float(terms[name]) > 0.0 for name in losses.PHYSICS_TERMS)
 
 
 def test_training_reduces_the_loss_and_hands_out_checkpoints():
@@ -134,7 +135,7 @@ def test_resume_equals_uninterrupted():
 
 def test_non_finite_loss_restores_the_last_good_state_and_lowers_the_rate(monkeypatch):
     calls = {"n": 0}
-    original = training.weighted_total
+    original = losses.weighted_total
 
     def flaky(terms, w_data):
         terms = original(terms, w_data)
@@ -143,7 +144,7 @@ def test_non_finite_loss_restores_the_last_good_state_and_lowers_the_rate(monkey
             terms["loss"] = terms["loss"] * float("nan")
         return terms
 
-    monkeypatch.setattr(training, "weighted_total", flaky)
+    monkeypatch.setattr(weighting, "weighted_total", flaky)
     model, problem = small_model(), small_problem()
     result = train(model, problem, TEST_BUDGET, seed=0, progress=False, snapshot_every=10)
     events = result.state["history"]["events"]
@@ -164,16 +165,40 @@ def test_monitor_is_recorded_against_wall_time():
     assert monitor["wall_s"] == sorted(monitor["wall_s"])
 
 
-def test_wall_time_guard_stops_early_and_says_so():
-    budget = Budget("test", "test_fast", iterations=50, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=0.0)
+def test_a_time_cap_stops_early_and_records_it():
+    budget = Budget("test", "test_fast", iterations=50, checkpoint_every=100, monitor_seconds=1e9)
     model, problem = small_model(), small_problem()
-    result = train(model, problem, budget, progress=False)
+    result = train(model, problem, budget, progress=False, max_wall_s=0.0)
     assert result.iterations == 1
-    assert "wall-time limit" in result.state["history"]["events"]["reason"][0]
+    assert result.state["history"]["events"]["reason"] == ["--max-minutes: stopped at step 1 of 50"]
+
+
+def test_a_budget_trains_every_step_however_slow_the_machine(monkeypatch):
+    """A clock that jumps 100 s a call (a machine thousands of times slower than this one,
+    or one under load): every budget, ``quick`` included, trains its full count and ends
+    on the weights an undisturbed clock gives."""
+    import time as clock
+
+    budget = dataclasses.replace(BUDGETS["quick"], preset="test_fast", iterations=30, compile=False,
+                                 monitor_seconds=1e9)
+    calm = train(small_model(), small_problem(), budget, progress=False)
+    ticks = {"t": 0.0}
+
+    def slow():
+        ticks["t"] += 100.0
+        return ticks["t"]
+
+    monkeypatch.setattr(clock, "perf_counter", slow)
+    model = small_model()
+    loaded = train(model, small_problem(), budget, progress=False)
+    assert loaded.iterations == calm.iterations == 30
+    assert loaded.state["history"]["events"]["step"] == []
+    assert loaded.wall_s > recipes.FIXED_BUDGET_RECORD["quick"]["max_wall_s"]   # past the retired guard
+    assert all(torch.equal(a, b) for a, b in zip(calm.state["model"].values(), loaded.state["model"].values()))
 
 
 def test_lbfgs_polish_resumes_exactly_and_lowers_the_loss(monkeypatch):
-    monkeypatch.setitem(PRESETS, "polish", training.Preset("polish", 2e-3, batch_size=128, polish_iterations=10))
+    monkeypatch.setitem(PRESETS, "polish", recipes.Preset("polish", 2e-3, batch_size=128, polish_iterations=10))
     budget = Budget("test", "polish", iterations=30, checkpoint_every=100, monitor_seconds=1e9, log_every=1)
     problem = small_problem()
     straight = small_model()
@@ -212,53 +237,48 @@ def test_warmup_objective_by_hand():
     with torch.no_grad():
         values = torch.stack(list(model(problem.probe_points)), dim=1)
     exact = TrainingProblem(SCENE, problem.collocation, problem.probe_points, values)
-    assert float(training.warmup_terms(model, exact)["loss"]) == pytest.approx(0.0, abs=1e-24)
+    assert float(losses.warmup_terms(model, exact)["loss"]) == pytest.approx(0.0, abs=1e-24)
     hotter = values.clone()
     hotter[3, 3] *= math.e
-    terms = training.warmup_terms(model, TrainingProblem(SCENE, problem.collocation, problem.probe_points, hotter))
+    terms = losses.warmup_terms(model, TrainingProblem(SCENE, problem.collocation, problem.probe_points, hotter))
     assert float(terms["loss"]) == pytest.approx(1.0 / values.shape[0], rel=1e-12)
-    assert all(float(terms[name]) == 0.0 for name in training.PHYSICS_TERMS)
+    assert all(float(terms[name]) == 0.0 for name in losses.PHYSICS_TERMS)
 
 
-def test_the_pace_watch_says_early_when_the_wall_time_guard_will_cut_a_run_short():
-    """24000 steps under a 1020 s limit: 30 ms a step fits (720 s), 75 ms does not and
-    is said after two windows, with the step the guard will stop at; one slow window
-    (a compile) between fast ones is not enough."""
+def test_the_pace_watch_says_once_what_the_rest_of_the_run_needs_and_where_a_cap_stops_it():
+    """24000 steps: from the first physics step (start 5000) the watch waits one window
+    (a compile) and says after the second what the remaining steps need here; under a
+    17 min cap, 75 ms a step is said to stop near the step the cap reaches, 30 ms is not."""
     clock = {"t": 0.0}
 
-    def run(paces):
+    def run(limit, seconds_per_step, start=5000):
         clock["t"] = 0.0
-        watch, step, said = training.PaceWatch(1020.0, 24000, 0, lambda: clock["t"]), 0, []
-        for seconds_per_step in paces:
-            for _ in range(int(training.PACE_WINDOW_S / seconds_per_step) + 1):
-                step += 1
-                clock["t"] += seconds_per_step
-                message = watch.check(step)
-                if message is not None:
-                    said.append((step, message))
+        watch, said = training.PaceWatch(limit, 24000, start, lambda: clock["t"]), []
+        for step in range(1, start + 3 * int(training.PACE_WINDOW_S / seconds_per_step) + 10):
+            clock["t"] += 0.001 if step <= start else seconds_per_step
+            message = watch.check(step)
+            if message is not None:
+                said.append((step, message))
         return said
 
-    assert run([0.030] * 10) == []
-    assert run([0.030, 0.200, 0.030, 0.030]) == []
-    said = run([0.075] * 6)
+    said = run(None, 0.030)
     assert len(said) == 1
     step, message = said[0]
-    assert step == pytest.approx(2 * training.PACE_WINDOW_S / 0.075, abs=3)  # the second window's end
-    assert "75.0 ms a step" in message and "wall-time limit of 1020 s" in message
-    reach = int(message.split("near step ")[1].split(",")[0])
-    assert reach == pytest.approx(1020.0 / 0.075, rel=0.01)
-    assert training.PaceWatch(None, 24000, 0, lambda: clock["t"]).check(10 ** 6) is None
+    assert step == pytest.approx(5000 + 2 * training.PACE_WINDOW_S / 0.030, abs=3)
+    remaining = 24000 - step
+    assert f"30.0 ms a step its remaining {remaining} steps need about {round(remaining * 0.030 / 60)} min" \
+        in message and "--max-minutes" not in message
+    assert "--max-minutes" not in run(17 * 60.0, 0.030)[0][1]
+    capped = run(17 * 60.0, 0.075)[0][1]
+    reach = int(capped.split("near step ")[1])
+    elapsed = 5000 * 0.001 + 2 * training.PACE_WINDOW_S
+    assert reach == pytest.approx(5000 + 2 * training.PACE_WINDOW_S / 0.075 + (17 * 60 - elapsed) / 0.075, rel=0.01)
 
 
-def test_training_warns_of_a_short_run_with_progress_off(monkeypatch, capsys):
+def test_training_says_its_pace_with_progress_off(monkeypatch, capsys):
     monkeypatch.setattr(training, "PACE_WINDOW_S", 0.0)
-    budget = Budget("test", "test_fast", iterations=10 ** 7, checkpoint_every=100, monitor_seconds=1e9,
-                    max_wall_s=60.0)
+    budget = Budget("test", "test_fast", iterations=10 ** 7, checkpoint_every=100, monitor_seconds=1e9)
     train(small_model(), small_problem(), budget, progress=False, stop_after=6, label="results/pipe/case")
-    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
-    assert len(warnings) == 1
-    assert warnings[0].startswith("train results/pipe/case: warning: at ")
-    assert "the wall-time limit of 60 s will stop it near step" in warnings[0]
-    fits = Budget("test", "test_fast", iterations=6, checkpoint_every=100, monitor_seconds=1e9, max_wall_s=1e6)
-    train(small_model(), small_problem(), fits, progress=False)
-    assert "warning" not in capsys.readouterr().err
+    lines = [line for line in capsys.readouterr().err.splitlines() if "ms a step" in line]
+    assert len(lines) == 1 and lines[0].startswith("train results/pipe/case: at ")
+    assert "need about" in lines[0] and "--max-minutes" not in lines[0]

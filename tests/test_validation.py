@@ -8,6 +8,7 @@ import pytest
 import xarray as xr
 
 from _synthetic_fields import FakeStages
+from pinn import recipes
 from cfd.errors import BadInput
 from pipeline import io, stages, validation
 from pipeline.cli import main
@@ -136,7 +137,7 @@ def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, ca
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
     monkeypatch.setattr(stages, "cfd_is_up_to_date", fakes.cfd_is_up_to_date)
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     out = ["--scene", "pipe_tiny", "--out", str(tmp_path / "results"), "--budget", "test", "--quiet"]
     assert main(["run", "all", *out, "--validate"]) == 0
@@ -195,7 +196,7 @@ def test_validation_never_reads_the_reference_fields(tmp_path, monkeypatch):
     from pinn import training
     from pipeline import train_stage
 
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=6, checkpoint_every=10, monitor_seconds=1e9, log_every=3))
     from _synthetic_fields import synthetic_reference
 
@@ -230,7 +231,7 @@ def test_recording_the_held_out_curve_leaves_the_training_bit_identical(tmp_path
     from pipeline import train_stage
     from pipeline.sample import sample_probes
 
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=6, checkpoint_every=10, monitor_seconds=0.0, log_every=3))
     reference = synthetic_reference()
     io.write_atomic(reference, tmp_path / "reference.nc")
@@ -275,7 +276,7 @@ def test_a_sparsity_study_validates_every_case_and_then_has_nothing_to_do(tmp_pa
     from pinn import training
 
     fakes = FakeStages().install(monkeypatch)     # the full models; the validations are real
-    monkeypatch.setitem(training.BUDGETS, "test", training.Budget(
+    monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
     results = tmp_path / "results"
     study = ["study", "sparsity", "--scene", "pipe_tiny", "--out", str(results), "--budget", "test", "--quiet"]
@@ -319,8 +320,8 @@ def test_the_fit_probes_of_a_split_train_with_the_budget_of_the_whole_layout(tmp
                             tmp_path, budget="default", device="cpu", seed=0, probes="heights6", split="height")
     fit = io.open_dataset(seen["fit"])
     assert np.unique(fit["z"].values).size == 5 and train_stage.layout_heights(fit) == 6
-    default = training.BUDGETS["default"]
-    assert train_stage.budget_for(default, seen["fit"]).preset == training.RECIPE
-    assert train_stage.budget_for(default, tmp_path / "probes.nc").preset == training.RECIPE
+    default = recipes.BUDGETS["default"]
+    assert train_stage.budget_for(default, seen["fit"]).preset == recipes.RECIPE
+    assert train_stage.budget_for(default, tmp_path / "probes.nc").preset == recipes.RECIPE
     io.write_atomic(sample_probes(reference, "heights4", seed=0), tmp_path / "probes4.nc")
-    assert train_stage.budget_for(default, tmp_path / "probes4.nc").preset == training.SPARSE_RECIPE
+    assert train_stage.budget_for(default, tmp_path / "probes4.nc").preset == recipes.SPARSE_RECIPE

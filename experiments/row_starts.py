@@ -1,11 +1,11 @@
 """Where training from few probe rows goes from other starts: a diagnostic, not a
-method (no budget uses it), for reading with :mod:`pipeline.loss_reading`.
+method (no budget uses it), for reading with :mod:`experiments.loss_reading`.
 
 ::
 
-    python -m pipeline.row_starts --scene pipe_coarse --reference REF.nc \\
+    python -m experiments.row_starts --scene pipe_coarse --reference REF.nc \\
         --probes results/pipe/heights2/probes.nc --out DIR --start rows [--walls]
-    python -m pipeline.row_starts ... --start every-cell
+    python -m experiments.row_starts ... --start every-cell
 
 ``--start rows``: the network is first fitted (``--prefit`` data-only steps) to the probe
 rows interpolated linearly in z at every grid row between the lowest and the highest
@@ -20,7 +20,7 @@ ordinary resumable run (``DIR/prefit``, ``DIR/rows``, ``DIR/every-cell``).
 Why: on ``pipe_coarse`` the rows start reaches a far lower heights2 loss than the
 recipe's own run yet stays as cold at the wall; the every-cell network, hot at the
 wall, reads about the same physics, so the two rows do not single out the flow
-(README, "PINN methods").
+(docs/methods.md).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import xarray as xr
 
 from cfd.errors import BadInput
 from cfd.scene import load_scene
-from pinn import sampling, training
+from pinn import recipes as training
 from pipeline import io, train_stage
 
 #: The probe variables a pseudo-probe file carries.
@@ -53,14 +53,44 @@ def _pseudo_probes(values: dict[str, np.ndarray], x: np.ndarray, z: np.ndarray, 
     return pseudo
 
 
+def row_table(points: np.ndarray, values: np.ndarray, grid_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Probe rows interpolated linearly in z: at every height of ``grid_z`` from the lowest
+    probe row to the highest, each value between the two rows around it, at the rows'
+    shared x. ``points`` (P, 2) are (x, z) of probes that lie in two or more rows with the
+    same x positions (a heights layout); ``values`` (P, V). Returns (points, values) of
+    the interpolated rows (a supervised row that is a height of ``grid_z`` carries its
+    probes' values exactly), rows ordered by z and each by x. ValueError names a layout
+    that is not rows."""
+    points, values = np.asarray(points, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    heights = np.unique(points[:, 1])
+    if heights.size < 2:
+        raise ValueError(f"row interpolation needs at least two probe rows; these probes lie at z = "
+                         f"{heights.tolist()}")
+    rows = [np.flatnonzero(points[:, 1] == height) for height in heights]
+    rows = [row[np.argsort(points[row, 0])] for row in rows]
+    x = points[rows[0], 0]
+    if any(row.size != x.size or not np.allclose(points[row, 0], x) for row in rows):
+        raise ValueError(f"row interpolation needs every probe row at the same x positions (a heights "
+                         f"layout, not scattered points): {len(rows)} rows of {sorted({r.size for r in rows})} "
+                         f"probes")
+    grid_z = np.unique(np.asarray(grid_z, dtype=np.float64))
+    targets = grid_z[(grid_z >= heights[0]) & (grid_z <= heights[-1])]
+    upper = np.clip(np.searchsorted(heights, targets, side="right"), 1, heights.size - 1)
+    weight = (targets - heights[upper - 1]) / (heights[upper] - heights[upper - 1])
+    table = np.stack([values[row] for row in rows])  # (rows, x, V)
+    interpolated = (1.0 - weight)[:, None, None] * table[upper - 1] + weight[:, None, None] * table[upper]
+    grid = np.stack([np.tile(x, targets.size), np.repeat(targets, x.size)], axis=1)
+    return grid, interpolated.reshape(-1, values.shape[1])
+
+
 def interpolated_rows(probes: xr.Dataset, grid_z: np.ndarray) -> xr.Dataset:
     """The probe rows interpolated linearly in z, at every height of ``grid_z`` from the
     lowest row to the highest, each between the two rows around it, at the rows' shared x
-    (:func:`pinn.sampling.interpolated_rows`, which the ``rowwarmup`` method fits too)."""
+    (:func:`row_table`)."""
     points = np.stack([probes["x"].values, probes["z"].values], axis=1)
     values = np.stack([probes[name].values for name in NAMES], axis=1)
     try:
-        grid, interpolated = sampling.interpolated_rows(points, values, grid_z)
+        grid, interpolated = row_table(points, values, grid_z)
     except ValueError as error:
         raise BadInput(f"row starts: {error}") from None
     return _pseudo_probes({name: interpolated[:, k] for k, name in enumerate(NAMES)}, grid[:, 0], grid[:, 1],
@@ -76,10 +106,10 @@ def every_cell(field: xr.Dataset, like: xr.Dataset) -> xr.Dataset:
 
 def _budget(name: str, iterations: int, **changes) -> str:
     """Register (in this process) the default budget with the recipe changed by ``changes``."""
-    preset = dataclasses.replace(training.PRESETS[training.RECIPE], name=f"{training.RECIPE}+{name}", **changes)
-    training.PRESETS[preset.name] = preset
-    training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
-                                                 iterations=iterations, max_wall_s=None, noisy_preset=None,
+    preset = dataclasses.replace(recipes.PRESETS[recipes.RECIPE], name=f"{recipes.RECIPE}+{name}", **changes)
+    recipes.PRESETS[preset.name] = preset
+    recipes.BUDGETS[name] = dataclasses.replace(recipes.BUDGETS["default"], name=name, preset=preset.name,
+                                                 iterations=iterations, noisy_preset=None,
                                                  sparse_preset=None)
     return name
 
@@ -97,7 +127,7 @@ def _train(scene, reference: Path, probes: Path, out: Path, budget: str, seed: i
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.row_starts", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.row_starts", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", default="pipe_coarse")
     parser.add_argument("--reference", required=True, help="the field file (its grid; every-cell: its values)")
     parser.add_argument("--probes", required=True, help="the probes.nc of the rows")
@@ -114,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         field, probes = io.read_field(reference), train_stage._read_probes(Path(args.probes))
         out.mkdir(parents=True, exist_ok=True)
         then = _budget("held" + ("+walls" if args.walls else ""), args.iterations, data_warmup=0,
-                       weight=training.DynamicWeight(w_max=HELD_DATA_WEIGHT, w_min=HELD_DATA_WEIGHT),
+                       weight=recipes.DynamicWeight(w_max=HELD_DATA_WEIGHT, w_min=HELD_DATA_WEIGHT),
                        walls=args.walls)
         label = args.start + ("-walls" if args.walls else "")
         if args.start == "every-cell":

@@ -1,21 +1,25 @@
-"""An ablation of the PINN methods of :class:`pinn.training.Preset` over the ``fast`` recipe.
+"""An ablation of the PINN methods of :class:`pinn.recipes.Preset` over the ``fast`` recipe.
 
 ::
 
-    python -m pipeline.ablation --scene pipe_coarse --out /tmp/abl [--iterations N]
+    python -m experiments.ablation --scene pipe_coarse --out /tmp/abl [--iterations N]
         [--methods logtheta,gradnorm,mirror,lbfgs64] [--combine logtheta+mirror] [--base lbfgs64]
-        [--table-dir results/studies]
+        [--table-dir results/studies/ablation]
+    python -m experiments.ablation --summarise --scene pipe_coarse,pipe,pipe_glass
+        [--table-dir results/studies/ablation] [--summary results/studies/ablation_pipe.md]
 
 Every row is the ``fast`` preset with the named methods switched on (and the
 ``--base`` methods in every row, the first row being ``fast`` with only those)
-(:data:`pinn.training.METHOD_VARIANTS`), trained for the same number of iterations
+(:data:`pinn.recipes.METHOD_VARIANTS`, and :data:`SETTING_VARIANTS` here), trained for the same number of iterations
 (the ``default`` budget's, unless ``--iterations``), the same seed and probe set,
 through the ordinary stages: sample, train, score and the held-out probe validation
 (:mod:`pipeline.validation`, a second model trained on most of the probes). Each
 variant has its own results tree under ``--out``
 (``<out>/runs/<row>[_iterations<N>][_noise<r>][_seed<N>]/``, :func:`row_name`) sharing
 the scene's reference (``<out>/reference/<scene>.nc``, made first when missing, used
-as it is when present), so a rerun skips whatever is up to date.
+as it is when present), so a rerun skips whatever is up to date. The tables go to
+``--table-dir`` (``results/studies/ablation/``, one per group and held-out split);
+``--summarise`` writes the page a reader opens, ``results/studies/ablation_pipe.md``.
 
 The verdict: a method "helps" only by what a user would have -- the held-out probe
 errors (their geometric mean over u_x, u_z, eps_s, theta_s) -- never by the full-field
@@ -33,16 +37,34 @@ import fractions
 import json
 import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from pinn import recipes
+from pinn.recipes import DynamicWeight
 from pipeline import io, report, stages, validation
 
 #: Relative change of the held-out geometric mean beyond which a row is called a change
 #: (one seed: the seed-to-seed spread is not measured here, so smaller changes are not read).
+#: One value of ``fast`` changed at a time (the learning rates keep their 100:1 decay),
+#: for re-choosing the recipe's own values by held-out probes (``--methods lr1e-3,...``);
+#: registered only by the rows that run them (docs/methods.md#the-recipes-own-values).
+SETTING_VARIANTS = {
+    "lr1e-3": {"learning_rate": 1e-3, "final_learning_rate": 1e-5},
+    "lr1e-2": {"learning_rate": 1e-2, "final_learning_rate": 1e-4},
+    "lr3e-2": {"learning_rate": 3e-2, "final_learning_rate": 3e-4},
+    "batch1024": {"batch_size": 1024},
+    "batch4096": {"batch_size": 4096},
+    "warmup2000": {"data_warmup": 2000},
+    "lbfgs3000": {"polish_iterations": 3000},
+    "nofinish": {"polish_iterations": 0},
+    "wmin0.1": {"weight": DynamicWeight(w_min=0.1)},
+    "wmin0.03": {"weight": DynamicWeight(w_min=0.03)},
+}
 VERDICT_MARGIN = 0.10
 COLUMNS = ("method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s",
            "heldout_u_x", "heldout_u_z", "heldout_eps_s", "heldout_theta_s", "heldout_geomean",
@@ -54,19 +76,25 @@ NOISE_COLUMNS = ("heldout_above_noise", "heldout_noise_z")
 NOISE_Z = 2.0
 #: Logged steps averaged for the final training losses (the minibatch losses are noisy).
 FINAL_LOSS_WINDOW = 20
+#: Where the split tables go (one per group and held-out split), and their summary one folder up,
+#: the file a reader opens (SPEC section 7).
+TABLE_DIR = Path("results/studies/ablation")
+SUMMARY = Path("results/studies/ablation_pipe.md")
+#: Where the groups' measurements are read (the summary links it).
+METHODS_PAGE = Path("docs/methods.md")
 
 
 def register_budget(methods: tuple[str, ...], iterations: int) -> str:
     """Register (in this process) the budget of one row: ``default`` with ``iterations``,
     no wall-time guard (every row runs every iteration), the preset ``fast+methods`` for
     noisy probes too."""
-    from pinn import training
+    from pinn import recipes as training
 
-    preset = training.variant_preset("fast", methods) if methods else training.PRESETS["fast"]
-    training.PRESETS.setdefault(preset.name, preset)
+    preset = recipes.variant_preset("fast", methods, SETTING_VARIANTS) if methods else recipes.PRESETS["fast"]
+    recipes.PRESETS.setdefault(preset.name, preset)
     name = f"ablation{iterations}-{preset.name}"
-    training.BUDGETS[name] = dataclasses.replace(training.BUDGETS["default"], name=name, preset=preset.name,
-                                                 iterations=iterations, max_wall_s=None, noisy_preset=None,
+    recipes.BUDGETS[name] = dataclasses.replace(recipes.BUDGETS["default"], name=name, preset=preset.name,
+                                                 iterations=iterations, noisy_preset=None,
                                                  sparse_preset=None)
     return name
 
@@ -80,7 +108,7 @@ def row_name(label: str, iterations: int, seed: int, noise: float) -> str:
     """A row's directory under ``<out>/runs``: its methods, its length where it is not the
     default budget's (so that ablations of one method at two lengths in one ``--out``
     never train over each other's rows), its noise and its seed."""
-    from pinn.training import BUDGETS
+    from pinn.recipes import BUDGETS
 
     length = "" if iterations == BUDGETS["default"].iterations else f"_iterations{iterations}"
     return label + length + stages.variant_name(seed, noise)
@@ -88,7 +116,7 @@ def row_name(label: str, iterations: int, seed: int, noise: float) -> str:
 
 def final_losses(model_path: Path) -> tuple[float, float]:
     """Unweighted physics sum and data loss, averaged over the last logged steps."""
-    from pinn.training import PHYSICS_TERMS
+    from pinn.losses import PHYSICS_TERMS
     from pipeline.figures import read_history
 
     history = read_history(model_path)
@@ -233,10 +261,17 @@ def verdicts(rows: list[dict]) -> None:
 
 
 def _commit() -> str:
+    """The commit of the code, and whether the package or this driver (experiments/, which
+    :data:`pipeline.report.CODE_PATHS` leaves out) has uncommitted changes."""
     head, changed = report.code_state()
     if head is None:
         return "unknown"
-    return head + (" with uncommitted changes" if changed else "")
+    try:
+        driver = subprocess.run(["git", "status", "--porcelain", "--", "experiments"], capture_output=True,
+                                text=True, timeout=5, cwd=Path(__file__).resolve().parent.parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        driver = ""
+    return head + (" with uncommitted changes" if changed or driver else "")
 
 
 def split_words(rows: list[dict]) -> str:
@@ -314,156 +349,54 @@ def read_table(path: Path) -> dict[str, dict]:
     return rows
 
 
-#: What each group of split tables holds, by its ``--label`` ("" for the methods).
+#: What each group of split tables holds, by its ``--label`` ("" for the methods): one line,
+#: the summary's heading; what each measured and how it reads is in docs/methods.md.
 GROUPS = {
-    "values": "The `fast` recipe's own values, one changed at a time (learning rate with its 100:1 decay, "
-              "minibatch, data warm-up), over `fast` as it was before this choice.",
-    "": "The methods of the PINN-accuracy issue, each alone or combined, over `fast` as it is now. The rows "
-        "with `mirror` were judged by the points split, which lets a mirror-symmetric network predict most "
-        "held-out probes from their measured twins (the split favours it); `mirrorpairs` below judges it "
-        "fairly.",
-    "full": "On the paper's 80 x 560 grid (scene `pipe`): `fast+lbfgs64`, the `default` budget's recipe "
-            "until this table chose SOAP over it, and it with one more method or value, 24000 iterations.",
-    "fullheight": "As `full`, judged by the height split (`--split height`: the validation model never sees "
-                  "one interior probe height, and is scored on it).",
-    "noise": "heights8 with 5 % relative probe noise (`--noise 0.05`; the held-out probes are noisy too, "
-             "so each held-out L2 carries the noise itself, about 0.05): the end of the data weight's "
-             "sigmoid lowered, over the `default` budget's recipe, 24000 iterations.",
-    "noisefit": "heights8 with 5 % relative probe noise, as `noise`: the discrepancy principle (no data term "
-                "fitted below the probes' own noise, `discrepancy`) over the `default` budget's recipe, "
-                "24000 iterations; judged with the probes' own noise taken out of the held-out L2 "
-                "(`heldout_above_noise`), a direction only where the noisy probes resolve it "
-                "(`heldout_noise_z`, two standard errors of the probe noise). `discrepancy2se` holds each "
-                "factor while its misfit lies within two standard errors of the floor's own scatter.",
-    "noisefitheight": "As `noisefit`, judged by the height split (`--split height`: the validation model "
-                      "never sees one interior probe height, and is scored on its noisy probes).",
-    "mirrorpairs": "Exact mirror symmetry (`mirror`) over the `default` budget's recipe, judged by the "
-                   "mirror-pairs split (`--split pairs`: both probes of each held-out mirror pair about x = 0 "
-                   "held out, so that no network can predict a held-out probe from its measured twin).",
-    "noisemirrorpairs": "As `mirrorpairs`, heights8 with 5 % relative probe noise over the noisy recipe "
-                        "(`fast+lbfgs64+soap+discrepancy2se`), judged as `noisefit` (the probes' own noise "
-                        "taken out, a direction only where the noisy probes resolve it).",
-    "mirroreven": "As `mirrorpairs`, the one-pass mirror (`mirroreven`: the network of the folded input "
-                  "(2 s_x^2 - 1, s_z), u_x = s_x N_0) in place of the two-pass average (`mirror`, "
-                  "whose rows are in `mirrorpairs`).",
-    "noisemirroreven": "As `noisemirrorpairs`, the one-pass mirror (`mirroreven`) over the noisy recipe.",
-    "twoheights": "heights2 (the paper's two probe heights), noise-free: the one-pass mirror (`mirroreven`), "
-                  "the z-band residual scale (`bandres`) and the scene's wall conditions as residuals "
-                  "(`walls`) over the noise-free recipe (`fast+lbfgs64+soap`), "
-                  "judged by the pairs split. Its held-out probes lie on the two supervised rows, so no "
-                  "split sees the development between them: the full field there is shown, never used.",
-    "bandheight": "heights8, noise-free: each equation's residual over its z-band's own terms (`bandres`, 16 "
-                  "bands of equal height) over the noise-free recipe (`fast+lbfgs64+soap`), judged by the "
-                  "height split, seeds 0 and 2 (held out z = 0.11325 m in the entry region and 0.42225 m in "
-                  "the widest gap of the developed flow; both named before any run).",
-    "wallsheight": "As `bandheight`, the scene's wall conditions as residuals (`walls`: no slip and adiabatic "
-                   "walls for `pipe_coarse`; beyond the paper, whose problem has no boundary conditions).",
-    "thetaheight": "As `bandheight`, the energy residual over the network's own granular temperature at each "
-                   "point (`thetares`; the other equations keep the global scale).",
-    "thetatwo": "As `twoheights` (shown only: its held-out probes lie on the two supervised rows), the "
-                "energy residual over the network's own temperature (`thetares`), alone and with the "
-                "scene's wall conditions (`walls+thetares`).",
-    "thetafull": "On the paper's 80 x 560 grid (scene `pipe`), heights8, noise-free: the energy residual over "
-                 "the network's own temperature (`thetares`) over the noise-free recipe (`fast+lbfgs64+soap`), "
-                 "24000 iterations, judged by the height split, seeds 0 and 2 (z = 0.11325 m and 0.42225 m "
-                 "held out, as `bandheight`).",
-    "kineticheight": "As `bandheight`, the energy residual over the network's own eps_s sqrt(theta_s) at each "
-                     "point (`kineticres`; the other equations keep the global scale).",
-    "kinetictwo": "As `thetatwo`, the energy residual over the network's own eps_s sqrt(theta_s) "
-                  "(`kineticres`).",
-    "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone over the recipe (the plain rule's "
-                 "rows, where measured, are in `noisefit`).",
-    "noisetheta": "On the paper's 80 x 560 grid (scene `pipe`), heights8 with 5 % relative probe noise: the "
-                  "energy residual over the network's own temperature (`thetares`) over the noisy recipe "
-                  "(`fast+lbfgs64+soap+discrepancy2se`), 24000 iterations, judged by the height split as "
-                  "`thetafull` (seeds 0 and 2), with the probes' own noise taken out as `noisefit`.",
-    "thetaglass": "As `thetafull`, on `pipe_glass` (glass beads and another inlet), where the choice of "
-                  "`thetares` made on `pipe` is checked: `thetares` over the noise-free recipe, heights8, 24000 "
-                  "iterations, the height split, seed 0.",
-    "thetafour": "As `thetafull`, from 4 probe heights (`heights4`, seeds 0, 1 and 2, the last two "
-                 "with `--held-out-only`; seeds 0 and 1 hold out the same height), where `thetares` was adopted from the 8-height rows: `thetares` over "
-                 "the noise-free recipe, 24000 iterations, judged by the height split (one interior height "
-                 "of the four never seen by the validation model). Why layouts of fewer than six heights "
-                 "train without it (`pinn.training.SPARSE_HEIGHTS`).",
-    "thetasix": "As `thetafour`, from 6 probe heights (`heights6`, seed 0): where between four heights and "
-                "eight the sign of `thetares`'s change lies.",
-    "lengthshort": "The budget's length under the noise-free recipe (`fast+lbfgs64+soap+thetares`), heights8, "
-                   "the height split (seed 0 holds out z = 0.11325 m, seed 1 z = 0.08175 m), `--held-out-only`: "
-                   "the default's 24000 iterations, each seed on the host of its `lengthlong` row.",
-    "lengthlong": "As `lengthshort`, 32000 iterations (seed 1 beside seed 1 of `lengthshort`).",
-    "randomshort": "As `lengthshort` from the 640 random probes (`random640`), judged by the points split "
-                   "(a seeded eighth of the probes held out), seed 0: 24000 iterations.",
-    "randomlong": "As `randomshort`, 32000 iterations, beside it.",
-    "fourshort": "As `lengthshort` from 4 probe heights (`heights4`), over the sparse layouts' recipe "
-                 "(`fast+lbfgs64+soap`), the height split (z = 0.11325 m, one interior height of the four, held "
-                 "out), seed 0: 24000 iterations.",
-    "fourlong": "As `fourshort`, 32000 iterations, beside it.",
-    "noiseshort": "As `lengthshort` at 5 % relative probe noise, over the noisy recipe "
-                  "(`fast+lbfgs64+soap+discrepancy2se`), seeds 0 and 2 (z = 0.11325 m and 0.42225 m held "
-                  "out): 24000 iterations.",
-    "noiselong": "As `noiseshort`, 32000 iterations, each seed beside its `noiseshort` row: whether the "
-                 "longer budget helps noisy probes too. Shown raw (`heldout_geomean`, not above the noise as "
-                 "`noiseshort`): at split 0 the held-out u_z error lies below the 5 % noise, so that split "
-                 "has no figure above it; read it against the `heldout_geomean` column of `noiseshort`'s "
-                 "split tables.",
-    "rowsfour": "As `thetafour` (seeds 0 and 2, `--held-out-only`), the data warm-up also fitting the probe "
-                "rows interpolated linearly in z (`rowwarmup`) over the sparse layouts' recipe "
-                "(`fast+lbfgs64+soap`): whether a start that spans the gaps between the rows helps "
-                "where the rows are few.",
-    "thetarad": "As `thetafull` (seed 0), residual-adaptive collocation draws (`rad`) over the noise-free "
-                "recipe with `thetares` (`fast+lbfgs64+soap+thetares`).",
-    "noiseprobes": "On the paper's 80 x 560 grid (scene `pipe`), heights8 with 5 % relative probe noise, over "
-                   "the noisy recipe (`fast+lbfgs64+soap+discrepancy2se`), 32000 iterations, judged by the "
-                   "mirror-pairs split (`--split pairs`, seeds 0 and 1: no held-out probe's twin in the fit): each "
-                   "probe averaged with its mirror twin before training (`mirrorprobes`), half the noise "
-                   "variance of the data. Both rows alone on the machine at two torch threads.",
-    "noisewalls": "As `noiselong` (seeds 0 and 2, 32000 iterations, the height split), the scene's wall "
-                  "conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`) over the noisy "
-                  "recipe: whether the walls hold the wall layer between the rows, where the noisy "
-                  "reconstruction's own near-wall u_z falls below zero (z = 0.3 m, between the rows at "
-                  "0.20925 and 0.42225 m).",
-    "gradlong": "As `lengthlong` (heights8 over the noise-free recipe `fast+lbfgs64+soap+thetares`, 32000 "
-                "iterations, the height split), the losses balanced by their gradient norms (`gradnorm`), "
-                "measured before only over `fast` and `fast+lbfgs64` on `pipe_coarse` and, without "
-                "`thetares`, seen to collapse theta_s on `pipe`: whether the energy residual over the "
-                "network's own temperature keeps the balance from it.",
-    "noisefinish": "As `noiselong` (32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m and "
-                   "0.42225 m held out), the noisy recipe without its L-BFGS finish (`nofinish`: SOAP to the "
-                   "last step): whether the float64 finish on a fixed collocation set fits the noisy probes "
-                   "below their noise.",
-    "noiseweights": "As `noiselong` (32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m and "
-                    "0.42225 m held out), each probe's misfit over its own noise variance (`noiseweights`, "
-                    "generalised least squares for relative noise, the true field's expected misfit per term "
-                    "unchanged) over the noisy recipe: whether the probes of small value, the slow dilute wall "
-                    "layer that the noisy reconstruction leaves slow between the rows, hold it when they "
-                    "count at their own small noise.",
-    "wallsfour": "As `fourlong` (heights4 over the sparse layouts' recipe `fast+lbfgs64+soap`, 32000 "
-                 "iterations, the height split, seeds 0 and 2: z = 0.11325 m and 0.42225 m held out), the "
-                 "scene's wall conditions as residuals (`walls`: no slip and adiabatic walls for `pipe`): "
-                 "whether, where the rows are few, the walls' shear holds the hot, slow wall layer that "
-                 "the reconstruction from two rows (`heights2`) leaves cold and slipping between them.",
-    "wallsglassfour": "As `wallsfour` on `pipe_glass` (glass beads and another inlet), where nothing was "
-                      "chosen: heights4 over the sparse layouts' recipe, 32000 iterations, the height split, "
-                      "seed 0 (z = 0.11325 m held out).",
-    "huberfour": "As `wallsfour` (heights4, 32000 iterations, the height split, seeds 0 and 2: z = 0.11325 m "
-                 "and 0.42225 m held out), over the sparse layouts' recipe with the walls "
-                 "(`fast+lbfgs64+soap+walls`), each residual under the pseudo-Huber loss about its "
-                 "equation's median (`huberres`): whether the entry's granular shock, costed in proportion "
-                 "to its residual and not its square, leaves the developed flow's balance room to count.",
-    "rowswalls": "As `huberfour` (heights4 over `fast+lbfgs64+soap+walls`, 32000 iterations, the height "
-                 "split, seeds 0 and 2), the data warm-up also fitting the probe rows interpolated linearly "
-                 "in z (`rowwarmup`, measured without the walls in `rowsfour`): whether a start whose wall "
-                 "layer is hot between the rows keeps it hot when the walls' shear is there to heat it.",
-    "kineticwalls": "As `kinetictwo` (heights2 on `pipe_coarse`, 9000 iterations, the pairs split; shown "
-                    "only), over the recipe with the scene's wall conditions (`fast+lbfgs64+soap+walls`): "
-                    "the energy residual over the network's own eps_s sqrt(theta_s) (`kineticres`), under "
-                    "which a cold layer's shear production no longer vanishes, where no slip keeps the "
-                    "wall layer sheared.",
-    "rootwalls": "As `kineticwalls` (heights2 on `pipe_coarse` over `fast+lbfgs64+soap+walls`, 9000 "
-                 "iterations, the pairs split; shown only): the residuals' values kept and their gradient "
-                 "that of the energy balance per sqrt(theta_s) (`rootres`), or per eps_s sqrt(theta_s) with "
-                 "the momentum balances per eps_s (`unitres`), so that a sheared layer's cold root and a "
-                 "decelerating layer's empty one no longer attract the descent.",
+    "values": "The `fast` recipe's own values, one changed at a time (learning rate, minibatch, data warm-up).",
+    "": "The methods of the PINN-accuracy issue over `fast`, alone or combined (`mirror`: see `mirrorpairs`).",
+    "full": "80 x 560 grid (`pipe`): `fast+lbfgs64` and it with one more method or value, 24000 iterations.",
+    "fullheight": "As `full`, judged by the height split.",
+    "noise": "heights8 at 5 % probe noise: the data weight's sigmoid ending lower, 24000 iterations.",
+    "noisefit": "heights8 at 5 % probe noise: the discrepancy principle (`discrepancy`, `discrepancy2se`).",
+    "noisefitheight": "As `noisefit`, judged by the height split.",
+    "mirrorpairs": "Exact mirror symmetry (`mirror`), judged by the mirror-pairs split.",
+    "noisemirrorpairs": "As `mirrorpairs` at 5 % probe noise, over the noisy recipe.",
+    "mirroreven": "As `mirrorpairs`, the one-pass mirror (`mirroreven`).",
+    "noisemirroreven": "As `noisemirrorpairs`, the one-pass mirror (`mirroreven`).",
+    "twoheights": "heights2: `mirroreven`, `bandres`, `walls` over `fast+lbfgs64+soap`, the pairs split (shown only).",
+    "bandheight": "heights8: the z-band residual scale (`bandres`) over `fast+lbfgs64+soap`, the height split.",
+    "wallsheight": "As `bandheight`, the wall conditions as residuals (`walls`).",
+    "thetaheight": "As `bandheight`, the energy residual over the network's own theta_s (`thetares`).",
+    "thetatwo": "As `twoheights` (shown only): `thetares`, alone and with `walls`.",
+    "thetafull": "80 x 560 grid (`pipe`), heights8: `thetares` over `fast+lbfgs64+soap`, the height split.",
+    "kineticheight": "As `bandheight`, the energy residual over eps_s sqrt(theta_s) (`kineticres`).",
+    "kinetictwo": "As `thetatwo`, the energy residual over eps_s sqrt(theta_s) (`kineticres`).",
+    "noiseband": "As `noisefit`, the banded rule `discrepancy2se` alone.",
+    "noisetheta": "80 x 560 grid at 5 % probe noise: `thetares` over the noisy recipe, the height split.",
+    "thetaglass": "As `thetafull`, on `pipe_glass`.",
+    "thetafour": "As `thetafull`, from heights4.",
+    "thetasix": "As `thetafour`, from heights6.",
+    "lengthshort": "`fast+lbfgs64+soap+thetares`, heights8, the height split, `--held-out-only`: 24000 iterations.",
+    "lengthlong": "As `lengthshort`, 32000 iterations.",
+    "randomshort": "As `lengthshort` from random640, the points split.",
+    "randomlong": "As `randomshort`, 32000 iterations.",
+    "fourshort": "As `lengthshort` from heights4, over the sparse layouts' recipe (`fast+lbfgs64+soap`).",
+    "fourlong": "As `fourshort`, 32000 iterations.",
+    "noiseshort": "As `lengthshort` at 5 % probe noise, over the noisy recipe.",
+    "noiselong": "As `noiseshort`, 32000 iterations (judged raw: `heldout_geomean`).",
+    "rowsfour": "As `thetafour` over `fast+lbfgs64+soap`, the warm-up also fitting the rows in z (`rowwarmup`).",
+    "thetarad": "As `thetafull`, residual-adaptive collocation draws (`rad`) over the recipe with `thetares`.",
+    "noiseprobes": "80 x 560 grid at 5 % noise, the pairs split: each probe averaged with its twin (`mirrorprobes`).",
+    "noisewalls": "As `noiselong`, the wall conditions as residuals (`walls`).",
+    "gradlong": "As `lengthlong`, the losses balanced by their gradient norms (`gradnorm`).",
+    "noisefinish": "As `noiselong`, without the L-BFGS finish (`nofinish`).",
+    "noiseweights": "As `noiselong`, each probe's misfit over its own noise variance (`noiseweights`).",
+    "wallsfour": "As `fourlong`, the wall conditions as residuals (`walls`).",
+    "wallsglassfour": "As `wallsfour`, on `pipe_glass`.",
+    "huberfour": "As `wallsfour`, each residual under the pseudo-Huber loss (`huberres`).",
+    "rowswalls": "As `huberfour`, the data warm-up also fitting the rows interpolated in z (`rowwarmup`).",
+    "kineticwalls": "As `kinetictwo`, over the recipe with the walls (`fast+lbfgs64+soap+walls`).",
+    "rootwalls": "As `kineticwalls`, the residuals' gradients rescaled per equation (`rootres`, `unitres`).",
 }
 
 
@@ -488,8 +421,9 @@ def split_tables(directory: Path, scene: str, others: tuple[str, ...] = ()) -> d
     return groups
 
 
-def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
-    """One group's rows side by side over the splits, judged by the held-out errors."""
+def group_lines(tables: dict[int, dict], stem: str, folder: str = ".") -> list[str]:
+    """One group's rows side by side over the splits, judged by the held-out errors;
+    ``folder``: where the split tables lie, relative to the summary (its links)."""
     splits = sorted(tables)
     methods = list(tables[splits[0]]) + [m for split in splits[1:] for m in tables[split]
                                          if m not in tables[splits[0]]]
@@ -503,7 +437,8 @@ def group_lines(tables: dict[int, dict], stem: str) -> list[str]:
     def cell(value):
         return "n/a" if value is None else f"{value:.0f}" if value >= 100 else f"{value:.3g}"
 
-    lines = ["Split tables: " + ", ".join(f"`{stem}{'' if split == 0 else f'_seed{split}'}.md`" for split in splits)
+    names = [f"{stem}{'' if split == 0 else f'_seed{split}'}.md" for split in splits]
+    lines = ["Split tables: " + ", ".join(f"[`{name}`]({(Path(folder) / name).as_posix()})" for name in names)
              + ".", "",
              "| method | wall_s | l2_u_z | l2_eps_s | l2_theta_s | "
              + " | ".join(f"heldout split {split}" for split in splits) + " | both | verdict |",
@@ -556,8 +491,9 @@ def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path
     """``out`` (``ablation_pipe.md``, SPEC section 7): for each of ``scenes`` in turn, every
     group of its split tables (:func:`split_tables`), each row over the splits that
     measured it, judged by the geometric mean of its held-out geometric means against the
-    group's first row over the same splits."""
+    group's first row over the same splits; each group links its split tables in ``directory``."""
     scenes = (scenes,) if isinstance(scenes, str) else tuple(scenes)
+    folder = os.path.relpath(directory, out.parent)
     by_scene = {scene: split_tables(directory, scene, scenes) for scene in scenes}
     missing = [scene for scene, groups in by_scene.items() if not groups]
     if missing:
@@ -565,8 +501,8 @@ def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path
     lines = [
         f"# Ablation of the PINN recipe and methods, scene{'s' if len(scenes) > 1 else ''} "
         + ", ".join(f"`{scene}`" for scene in scenes), "",
-        "Rows measured by `python -m pipeline.ablation` (one table per held-out split, `--seed`), "
-        "summarised by `python -m pipeline.ablation --summarise`. Each row is the group's first row with "
+        "Rows measured by `python -m experiments.ablation` (one table per held-out split, `--seed`), "
+        "summarised by `python -m experiments.ablation --summarise`. Each row is the group's first row with "
         "the named methods or values changed, the same iterations and seed. `heldout split N` is the "
         "geometric mean over u_x, u_z, eps_s, theta_s of the held-out probe L2 of a model trained on the "
         "other probes (for heights8 7/8 of them; each group's own table says how many); `both` is the "
@@ -574,22 +510,23 @@ def summarise(directory: Path, scenes: str | tuple[str, ...], out: Path) -> Path
         "the verdict compares it with the first row's over the same splits, at a "
         f"{100 * VERDICT_MARGIN:.0f} % margin; \"mixed\": one split better and another worse, each beyond "
         "the margin (the change is then not read as either). The full-field L2 (`l2_*`, the full-probe model) is the "
-        "test-set score: shown, never used to choose.", ""]
+        "test-set score: shown, never used to choose. What each group measured, and how it reads: "
+        f"[`docs/methods.md`]({Path(os.path.relpath(METHODS_PAGE, out.parent)).as_posix()}).", ""]
     for scene, groups in by_scene.items():
         for label in sorted(groups, key=lambda name: (name not in GROUPS, list(GROUPS).index(name)
                                                       if name in GROUPS else 0, name)):
             stem = f"ablation_{scene}" + (f"_{label}" if label else "")
             title = GROUPS.get(label, f"Group `{label}`.")
             heading = title if len(scenes) == 1 else f"`{scene}`: {title}"
-            lines += [f"## {heading}", ""] + group_lines(groups[label], stem) + [""]
+            lines += [f"## {heading}", ""] + group_lines(groups[label], stem, folder) + [""]
     out.write_text("\n".join(lines).rstrip() + "\n")
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pinn.training import BUDGETS, METHOD_VARIANTS, SETTING_VARIANTS
+    from pinn.recipes import BUDGETS, METHOD_VARIANTS
 
-    parser = argparse.ArgumentParser(prog="python -m pipeline.ablation", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="pipe_coarse")
     parser.add_argument("--out", type=Path, help="results tree of the runs (required unless --summarise)")
     parser.add_argument("--probes", default="heights8")
@@ -608,7 +545,9 @@ def main(argv: list[str] | None = None) -> int:
                              "other than the default wants its own --out and --label")
     parser.add_argument("--combine", action="append", default=[],
                         help="a row with several methods on, e.g. logtheta+mirror (repeatable)")
-    parser.add_argument("--table-dir", type=Path, default=Path("results/studies"))
+    parser.add_argument("--table-dir", type=Path, default=TABLE_DIR, help=f"the split tables (default: {TABLE_DIR})")
+    parser.add_argument("--summary", type=Path, default=SUMMARY,
+                        help=f"the summary --summarise writes (default: {SUMMARY})")
     parser.add_argument("--label", default="",
                         help="a group name for the tables: ablation_<scene>_<label>[_seed<N>]")
     parser.add_argument("--held-out-only", action="store_true",
@@ -616,14 +555,14 @@ def main(argv: list[str] | None = None) -> int:
                              "--seed does not change: the seed-0 table has it); no l2_* or final_loss_* "
                              "columns")
     parser.add_argument("--summarise", action="store_true",
-                        help="only write <table-dir>/ablation_pipe.md from the split tables of --scene "
+                        help="only write --summary from the split tables of --scene "
                              "(several, comma-separated: one part each)")
     args = parser.parse_args(argv)
     if not re.fullmatch(r"(?!seed)[a-z]*", args.label):
         parser.error(f"--label {args.label}: lower-case letters only, not starting with 'seed'")
     if args.summarise:
         scenes = tuple(args.scene.split(","))
-        print(f"ablation: wrote {summarise(args.table_dir, scenes, args.table_dir / 'ablation_pipe.md')}")
+        print(f"ablation: wrote {summarise(args.table_dir, scenes, args.summary)}")
         return 0
     if args.out is None:
         parser.error("--out is required")
@@ -648,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
               "measured twins (pipeline.validation.holdout_mirror_pairs); --split pairs compares it fairly",
               file=sys.stderr)
     # the runs' directory is this machine's; the table names the commit instead
-    command = "python -m pipeline.ablation " + " ".join(
+    command = "python -m experiments.ablation " + " ".join(
         [f"--scene {args.scene}", "--out DIR", f"--probes {args.probes}", f"--seed {args.seed}"]
         + ([f"--noise {args.noise:g}"] if args.noise else [])
         + [f"--iterations {args.iterations}", f"--methods {args.methods}"]

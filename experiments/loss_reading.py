@@ -2,11 +2,11 @@
 file's grid: the unweighted physics (each equation's mean squared residual over its
 global scale, :func:`pinn.residuals.residual_scales`, with or without the temperature
 scaling of the energy residual), where in z it lies, and the data misfit against the
-probes (:func:`pinn.training.data_losses`).
+probes (:func:`pinn.losses.data_losses`).
 
 ::
 
-    python -m pipeline.loss_reading --scene pipe --reference results/reference/pipe.nc \\
+    python -m experiments.loss_reading --scene pipe --reference results/reference/pipe.nc \\
         --probes results/pipe/heights2/probes.nc results/pipe/heights2/model.h5 \\
         results/pipe/heights8/model.h5 [--thetares]
 
@@ -30,7 +30,7 @@ import torch
 from cfd.errors import BadInput
 from cfd.scene import Scene, load_scene
 from pinn.residuals import EQUATIONS, jet_residuals, residual_scales
-from pinn.training import TrainingProblem, data_losses, energy_scaled
+from pinn.losses import TrainingProblem, data_losses, energy_scaled
 from pipeline import io
 from pipeline.train_stage import _probe_arrays, _read_probes, collocation_points, load_model
 
@@ -92,7 +92,7 @@ def _line(path: str, reading: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.loss_reading", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.loss_reading", description=__doc__.split("\n\n")[0])
     parser.add_argument("models", nargs="+", help="model.h5 files of trained networks")
     parser.add_argument("--scene", default="pipe")
     parser.add_argument("--reference", required=True, help="a field file whose grid the physics is read on")
