@@ -44,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pinn import recipes
 from pinn.recipes import DynamicWeight
 from pipeline import io, report, stages, validation
 
@@ -88,7 +87,7 @@ def register_budget(methods: tuple[str, ...], iterations: int) -> str:
     """Register (in this process) the budget of one row: ``default`` with ``iterations``,
     no wall-time guard (every row runs every iteration), the preset ``fast+methods`` for
     noisy probes too."""
-    from pinn import recipes as training
+    from pinn import recipes
 
     preset = recipes.variant_preset("fast", methods, SETTING_VARIANTS) if methods else recipes.PRESETS["fast"]
     recipes.PRESETS.setdefault(preset.name, preset)

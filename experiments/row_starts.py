@@ -35,7 +35,7 @@ import xarray as xr
 
 from cfd.errors import BadInput
 from cfd.scene import load_scene
-from pinn import recipes as training
+from pinn import recipes
 from pipeline import io, train_stage
 
 #: The probe variables a pseudo-probe file carries.

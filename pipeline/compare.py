@@ -163,7 +163,8 @@ def _table(result: dict, names, args: argparse.Namespace, grids: dict[str, str])
 def main(args: argparse.Namespace) -> int:
     """``pipeline compare A.nc B.nc [--var ...] [--var-a ...] [--var-b ...] [--scene S]
     [--bands N] [--json]``."""
-    from pipeline.stages import band_count, field_scene, say
+    from pipeline.check import band_count, field_scene
+    from pipeline.stages import say
 
     bands = band_count(args)
     maps = {"a": _name_map(args.var, args.var_a, "--var-a"), "b": _name_map(args.var, args.var_b, "--var-b")}

@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-import xarray as xr
 
 from _synthetic_fields import SCENE, synthetic_fields, synthetic_reference
 from cfd.scene import load_scene

@@ -24,7 +24,6 @@ def forked_workers(monkeypatch):
     test budgets registered here hold there too; one torch thread everywhere, so that
     both runs do the same arithmetic."""
     import dask
-    from pinn import training
 
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from _synthetic_fields import SCENE, FakeStages, perturbed, synthetic_reference
-from pipeline import figures, io, report, stages
+from pipeline import figures, report, stages
 from pipeline.cli import main
 from pipeline.sample import sample_probes
 from pipeline.score import score

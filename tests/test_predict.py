@@ -14,7 +14,6 @@ from pipeline.predict import load_field
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A real 10-step training on the synthetic pipe_tiny reference."""
-    from pinn import training
 
     root = tmp_path_factory.mktemp("predict")
     patch = pytest.MonkeyPatch()

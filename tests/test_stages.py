@@ -549,7 +549,6 @@ def test_study_cost_trains_each_budget_with_each_engine(tmp_path, monkeypatch, c
     warm-up, so the residual engine is used from the first step): nested autograd and the
     jets are one loss differentiated two ways, so the two runs reach the same accuracy;
     the runs live outside the main results, and a second call trains nothing."""
-    from pinn import training
 
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
@@ -604,7 +603,6 @@ def test_run_all_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
     """The real PINN stage for a few iterations on the synthetic reference (the CFD
     stage stays a fake: its real run takes far longer than a test may)."""
     pytest.importorskip("pipeline.train_stage")
-    from pinn import training
 
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
@@ -643,7 +641,6 @@ def test_run_all_on_the_real_pipe_reference_renamed_and_regridded_mfix_style(tmp
     """Issue 4's done-when: the committed CFD reference, regridded onto a 20 x 140 grid
     and written with MFIX names and CGS units, through `run all --reference` with the
     real training stage (a few iterations) and the real score, figures and report."""
-    from pinn import training
 
     monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))
@@ -668,7 +665,6 @@ def test_run_all_on_the_real_pipe_reference_renamed_and_regridded_mfix_style(tmp
 def test_the_real_pipe_tiny_reference_through_real_training(tmp_path, monkeypatch, capsys):
     """The CFD engineer's pipe_tiny field, given as --reference, through the real
     training stage for a few iterations, score, figures and report."""
-    from pinn import training
 
     monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
         "test", "fast", iterations=10, checkpoint_every=10, monitor_seconds=1e9, log_every=5))

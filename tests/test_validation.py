@@ -132,7 +132,6 @@ def test_the_paired_change_is_in_standard_errors_of_the_probe_noise():
 
 
 def test_run_all_validate_with_the_real_training_stage(tmp_path, monkeypatch, capsys):
-    from pinn import training
 
     fakes = FakeStages()
     monkeypatch.setattr(stages, "run_cfd", fakes.run_cfd)
@@ -193,7 +192,6 @@ def test_validation_never_reads_the_reference_fields(tmp_path, monkeypatch):
     """The held-out errors are bit-identical whatever the reference's fields hold (here
     scrambled): only its grid (the collocation points) reaches the optimiser; the
     fields feed only the monitor's record of full-field L2."""
-    from pinn import training
     from pipeline import train_stage
 
     monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
@@ -227,7 +225,6 @@ def test_recording_the_held_out_curve_leaves_the_training_bit_identical(tmp_path
     """The held-out points only feed the monitor: the trained weights with and without
     them are the same to the bit."""
     from _synthetic_fields import synthetic_reference
-    from pinn import training
     from pipeline import train_stage
     from pipeline.sample import sample_probes
 
@@ -273,7 +270,6 @@ def test_a_sparsity_study_validates_every_case_and_then_has_nothing_to_do(tmp_pa
     (the real validation training) beside its scores, without training its full model
     again; a second call trains nothing; a study with the height split stops before any
     training, naming the strategies that have no interior height to hold out."""
-    from pinn import training
 
     fakes = FakeStages().install(monkeypatch)     # the full models; the validations are real
     monkeypatch.setitem(recipes.BUDGETS, "test", recipes.Budget(
@@ -301,7 +297,6 @@ def test_the_fit_probes_of_a_split_train_with_the_budget_of_the_whole_layout(tmp
     its fit probes state the layout's six heights, and the budget they get is the one the
     full probe set gets (the recipe, not the sparse layouts' preset)."""
     from _synthetic_fields import synthetic_reference
-    from pinn import training
     from pipeline import train_stage
     from pipeline.sample import sample_probes
 
