@@ -27,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline import io
 from pipeline.score import PAPER_FULL_FIELD
 
 #: The scene the paper's figures are for; any other scene has none to stand beside.
@@ -205,6 +206,33 @@ def cfd_cost_table(results: Path, scene: str = "pipe") -> str:
     return "\n".join(lines)
 
 
+def reference_error_table(results: Path, scene: str = "pipe") -> str:
+    """The reference's own error: ``results/reference/<scene>.nc`` against its fine field
+    (``<scene>_fine.nc``, :mod:`pipeline.fine`), full field, developed region and per
+    z-band, as ``pipeline compare`` reads them."""
+    from pipeline.compare import compare_fields
+
+    reference = Path(results) / "reference" / f"{scene}.nc"
+    fine = Path(results) / "reference" / f"{scene}_fine.nc"
+    if not fine.is_file():
+        return f"No fine field of `{scene}` is committed (`pipeline run cfd --scene {scene} --fine` makes one)."
+    fine_field, own = io.read_field(fine), io.read_field(reference)
+    figures = compare_fields(fine_field, own, QUANTITIES, 8)
+    lines = ["| region | u_z | eps_s | theta_s |", "|---|---|---|---|",
+             f"| full field | {' | '.join(_sci(figures['full_field'][q], 2) for q in QUANTITIES)} |",
+             f"| developed, z > {figures['developed_from_z']:.3g} m | "
+             f"{' | '.join(_sci(figures['developed'][q], 2) for q in QUANTITIES)} |"]
+    for band in figures["bands"]:
+        lines.append(f"| z = {band['z_from']:.3g}-{band['z_to']:.3g} m | "
+                     f"{' | '.join(_sci(band[q], 2) for q in QUANTITIES)} |")
+    lines += ["", f"L2 relative difference of `results/reference/{scene}.nc` against the "
+                  f"{fine_field.attrs.get('fine_grid')} {fine_field.attrs.get('fine_convection_scheme')} field "
+                  f"averaged onto its grid (`{fine.relative_to(results).as_posix()}` in `results/`; that run took "
+                  f"{float(fine_field.attrs.get('fine_wall_time_s', float('nan'))):.0f} s of wall time, the "
+                  f"reference {float(own.attrs.get('wall_time_s', float('nan'))):.0f} s)."]
+    return "\n".join(lines)
+
+
 #: Marker name -> the function that makes its block.
 TABLES: dict[str, Callable[[Path], str]] = {
     "headline": headline_table,
@@ -213,6 +241,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "sparsity": sparsity_table,
     "cost-pinn": pinn_cost_table,
     "cost-cfd": cfd_cost_table,
+    "reference-error": reference_error_table,
 }
 
 _BLOCK = re.compile(r"^<!-- (?P<name>[a-z-]+):start -->\n(?P<body>.*?)\n<!-- (?P=name):end -->$",

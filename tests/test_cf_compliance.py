@@ -8,7 +8,7 @@ import json
 import pytest
 
 from _synthetic_fields import mfix_style
-from pinn import recipes, training
+from pinn import recipes
 from pipeline import io
 from pipeline.cli import main
 

@@ -56,7 +56,7 @@ def test_every_generated_block_is_up_to_date(page):
 
 
 def test_the_pages_that_quote_results_carry_their_tables():
-    assert set(headline.blocks(docs("accuracy.md"))) == {"headline", "seeds", "sparsity", "spread"}
+    assert set(headline.blocks(docs("accuracy.md"))) == {"headline", "seeds", "sparsity", "spread", "reference-error"}
     assert set(headline.blocks(docs("cost.md"))) == {"cost-pinn", "cost-cfd"}
 
 
@@ -244,10 +244,13 @@ def _cfd_rows() -> dict[tuple[str, str], dict]:
 
 
 def test_the_references_own_error_is_the_cfd_ladders():
+    """Two routes to one figure: the committed fine field against the reference
+    (the generated block) and the CFD ladder's 80 x 560 rung against its finest field
+    (made at the old linear tolerance, 3.8e-5 apart) agree to the digits printed."""
     row = _cfd_rows()[("80 x 560", "van_leer")]
-    quoted = (f"{float(row['l2_u_z']):.1e} (u_z), {float(row['l2_eps_s']):.1e} (eps_s) and "
-              f"{float(row['l2_theta_s']):.1e} (theta_s)").replace("e-0", "e-")
-    assert quoted in prose("accuracy.md")
+    ladder = [f"{float(row[f'l2_{name}']):.1e}".replace("e-0", "e-") for name in ("u_z", "eps_s", "theta_s")]
+    block = headline.blocks(docs("accuracy.md"))["reference-error"][0]
+    assert f"| full field | {' | '.join(ladder)} |" in block
 
 
 def _pinn_final(budget: str, engine: str) -> dict:

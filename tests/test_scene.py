@@ -53,7 +53,7 @@ BAD = [
     (_edited("gravity = [0.0, 0.0]", "gravity = 9.81"), "effects.gravity"),
     (_edited("conduction = true", "conduction = 1"), "effects.conduction"),
     (_edited('velocity = "no-slip"', 'velocity = "sticky"'), "walls.velocity"),
-    (_edited("max_sweeps = 8", "max_sweeps = 8\nlinear_tolerance = 1.5"), "solver.linear_tolerance"),
+    (_edited("linear_tolerance = 1.0e-6", "linear_tolerance = 1.5"), "solver.linear_tolerance"),
     (_edited("max_sweeps = 8", 'max_sweeps = 8\ncorrection = "piso"'), "solver.correction"),
     (_edited("[inlet]", "[inlet]\n"), None),
     ("[grid\nnx=1", "not valid TOML"),

@@ -46,7 +46,8 @@ def test_committed_reference_looks_like_the_papers():
     assert 1.80 <= _centre(u_z)[row] <= 1.97
     assert np.abs(u_x[z < 0.15]).max() > 3 * np.abs(u_x[z > 0.3]).max()
     assert dataset.attrs["mass_balance_relative"] < 1e-4
-    assert dataset.attrs["symmetry_relative"] < 1e-8
+    # round-off, or the linear solves' own tolerance where the scene loosens it (pipe.toml: 1e-6)
+    assert dataset.attrs["symmetry_relative"] < max(1e-8, load_scene("pipe").solver.linear_tolerance)
 
 
 @pytest.mark.slow

@@ -30,7 +30,6 @@ BUDGET = Budget("test", "test_fast", iterations=16, checkpoint_every=8, monitor_
 @pytest.fixture(autouse=True)
 def test_preset(monkeypatch):
     """The fast recipe without its data warm-up, so that a few steps exercise the physics."""
-    from pinn import training
 
     monkeypatch.setitem(recipes.PRESETS, "test_fast",
                         dataclasses.replace(recipes.PRESETS["fast"], data_warmup=0, warmup=5))
@@ -211,7 +210,6 @@ def test_cuda_without_a_gpu_says_so(reference, tmp_path):
 
 
 def test_checkpoint_round_trip_of_the_lbfgs_polish(tmp_path, monkeypatch):
-    from pinn import training
 
     monkeypatch.setitem(recipes.PRESETS, "polish", recipes.Preset("polish", 1e-3, batch_size=30,
                                                                     polish_iterations=3))
@@ -272,7 +270,6 @@ def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
     channel, gets the plain network, and the settings say why."""
     from pathlib import Path
 
-    from pinn import training
     from pipeline.train_stage import MIRROR_TOLERANCE, mirror_asymmetry, training_settings
 
     reference_path = Path(__file__).resolve().parents[1] / "results" / "reference" / "pipe.nc"
@@ -282,7 +279,8 @@ def test_the_mirror_is_kept_only_for_a_symmetric_case(tmp_path):
     budget = dataclasses.replace(recipes.BUDGETS["default"], name="mirrored", preset="fast+mirror")
     assert recipes.PRESETS[budget.preset].mirror
     reference = io.read_field(reference_path)
-    assert mirror_asymmetry(scene, reference)[0] < 1e-10
+    # symmetric to the linear solves' tolerance (pipe.toml's linear_tolerance), far inside the mirror's
+    assert mirror_asymmetry(scene, reference)[0] < scene.solver.linear_tolerance < MIRROR_TOLERANCE
     kept = training_settings(scene, reference_path, None, budget, "cpu", 0, "heights8")
     assert kept["preset"]["mirror"] and "mirror_note" not in kept
 
