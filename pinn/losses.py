@@ -203,6 +203,29 @@ def weighted_total(terms: dict[str, torch.Tensor], w_data: float) -> dict[str, t
     return {**terms, "loss": (1.0 - w_data) * physics + w_data * terms["loss_data"]}
 
 
+def residual_vector(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor, w_data: float,
+                    residuals_of=jet_residuals) -> torch.Tensor:
+    """The loss as a sum of squares, ``loss = ||r||^2`` of :func:`weighted_total` at
+    ``w_data``: each equation's scaled residual at ``points`` (and at the wall points,
+    where the problem has them) times sqrt((1 - w_data) / count), and each probe's
+    scaled misfit of :func:`data_losses` times sqrt(w_data / P); for a Gauss-Newton
+    finish (:mod:`pinn.gauss_newton`)."""
+    scales = residual_scales(problem.scene)
+    physics = (1.0 - w_data) ** 0.5
+    residuals = residuals_of(model, points, problem.scene)
+    parts = [residuals[eq] / scales[eq] * (physics / points.shape[0] ** 0.5) for eq in EQUATIONS]
+    if problem.wall_points is not None:
+        walls = jet_wall_residuals(model, problem.wall_points, problem.scene)
+        parts += [residual * (physics / residual.shape[0] ** 0.5) for residual in walls.values()]
+    u0 = problem.scene.inlet.u_z
+    fields, data = model(problem.probe_points), problem.probe_values
+    share = (w_data / data.shape[0]) ** 0.5
+    parts += [(fields.u_x - data[:, 0]) / u0 * share, (fields.u_z - data[:, 1]) / u0 * share,
+              (fields.eps_s - data[:, 2]) * share,
+              problem.temperature_weight.sqrt() * (fields.theta_s - data[:, 3]) / u0 ** 2 * share]
+    return torch.cat([part.reshape(-1) for part in parts])
+
+
 def total_loss(model: GranularPINN, problem: TrainingProblem, points: torch.Tensor,
                w_data: float, residuals_of=jet_residuals) -> dict[str, torch.Tensor]:
     """Every loss term and ``loss`` = w_phy sum(L_phys) + w_data L_data."""
