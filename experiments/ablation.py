@@ -63,6 +63,10 @@ SETTING_VARIANTS = {
     "nofinish": {"polish_iterations": 0},
     "wmin0.1": {"weight": DynamicWeight(w_min=0.1)},
     "wmin0.03": {"weight": DynamicWeight(w_min=0.03)},
+    # the Levenberg-Marquardt finish (pinn/gauss_newton.py) in place of L-BFGS, over
+    # lbfgs64's float64 draw: 50 steps on a draw renewed every 10, set before any run
+    # (issue 51: to be chosen by the reconstruction's residual and held-out rows)
+    "lm50": {"polish_method": "gauss_newton", "polish_iterations": 50, "polish_resample": 10},
 }
 VERDICT_MARGIN = 0.10
 COLUMNS = ("method", "iterations", "wall_s", "l2_u_z", "l2_eps_s", "l2_theta_s",

@@ -1,18 +1,23 @@
-"""The L-BFGS finish of a run's last iterations.
+"""The finish of a run's last iterations.
 
 The Adam (or SOAP) phase leaves the loss in a valley whose floor a first-order method
-crosses slowly; the finish is L-BFGS with a strong-Wolfe line search on one fixed draw
-of collocation points (renewed every ``polish_resample`` iterations), optionally in
-float64 (docs/methods.md#lbfgs64). One iteration per training step, so checkpoints and
-the monitor keep their rhythm.
+crosses slowly. The finish is L-BFGS with a strong-Wolfe line search (the recipes',
+docs/methods.md#lbfgs64), or Levenberg-Marquardt steps on the loss as a sum of squares
+(``polish_method = "gauss_newton"``, :mod:`pinn.gauss_newton`; not in a recipe yet), on
+one fixed draw of collocation points renewed every ``polish_resample`` iterations,
+optionally in float64. One iteration per training step, so checkpoints and the monitor
+keep their rhythm.
 """
 
 from __future__ import annotations
 
 import torch
 
-from pinn.losses import TrainingProblem, compiled_loss_terms
+from pinn.gauss_newton import LevenbergMarquardt, residual_function
+from pinn.losses import TrainingProblem, compiled_loss_terms, residual_vector
 from pinn.residuals import jet_residuals
+
+POLISH_METHODS = ("lbfgs", "gauss_newton")
 
 
 
@@ -51,8 +56,9 @@ def _polish_step(model, polisher, compute_terms, points, weigh):
 
 
 class Polish:
-    """The L-BFGS finish of the last ``preset.polish_iterations`` steps (:class:`pinn.recipes.Preset`):
-    its collocation draw, its optimiser and its precision.
+    """The finish of the last ``preset.polish_iterations`` steps (:class:`pinn.recipes.Preset`):
+    L-BFGS, or Levenberg-Marquardt steps (``polish_method``); its collocation draw, its
+    optimiser and its precision.
 
     With ``polish_dtype`` "float64" the network is promoted when the polish begins and the
     loss is evaluated on a float64 copy of the problem (compiled anew when the budget
@@ -68,6 +74,13 @@ class Polish:
         self.problem, self.compute_terms = problem, compute_terms
         self.compile_enabled, self.residuals_of = compile_enabled, residuals_of
         self.optimizer, self.index = None, None
+        if preset.polish_method not in POLISH_METHODS:
+            raise ValueError(f"preset {preset.name}: unknown polish method {preset.polish_method!r} "
+                             f"(one of {', '.join(POLISH_METHODS)})")
+        if preset.polish_method == "gauss_newton" and (preset.loss_balance != "sigmoid" or preset.data_discrepancy):
+            raise ValueError(f"preset {preset.name}: the Gauss-Newton finish minimises the sigmoid-weighted loss "
+                             f"as a sum of squares; it does not combine with loss_balance="
+                             f"{preset.loss_balance!r} or the discrepancy control")
 
     def promote(self) -> None:
         """The network (and the problem the loss sees) in the polish's precision."""
@@ -87,11 +100,34 @@ class Polish:
         self.promote()
         n_collocation = self.problem.collocation.shape[0]
         self.index = torch.randperm(n_collocation, generator=generator)[:min(size, n_collocation)]
-        self.optimizer = _make_polisher(self.model, self.preset)
+        self.optimizer = self._make()
+
+    def _make(self):
+        if self.preset.polish_method == "gauss_newton":
+            return _GaussNewtonPolisher()
+        return _make_polisher(self.model, self.preset)
 
     def step(self, weigh):
         points = self.problem.collocation[self.index.to(self.problem.collocation.device)]
+        if self.preset.polish_method == "gauss_newton":
+            return self._gauss_newton_step(points, weigh)
         return _polish_step(self.model, self.optimizer, self.compute_terms, points, weigh)
+
+    def _gauss_newton_step(self, points, weigh):
+        """One Levenberg-Marquardt step on the loss at this step's data weight, as the
+        residual vector of :func:`pinn.losses.residual_vector`; (terms, w_data) after
+        it, or None when the loss or the weights went non-finite."""
+        _, w_data = weigh(self.compute_terms(points))
+        theta, residuals, load = residual_function(
+            self.model, lambda model: residual_vector(model, self.problem, points, w_data, self.residuals_of))
+        moved, _ = self.optimizer.method.step(residuals, theta)
+        if not bool(torch.isfinite(moved).all()):
+            return None
+        load(moved)
+        terms, w_data = weigh(self.compute_terms(points))
+        if not bool(torch.isfinite(terms["loss"])):
+            return None
+        return terms, w_data
 
     def stop(self) -> None:
         self.optimizer = None
@@ -104,8 +140,22 @@ class Polish:
     def load_state_dict(self, state: dict) -> None:
         self.promote()
         self.index = state["polish_index"]
-        self.optimizer = _make_polisher(self.model, self.preset)
+        self.optimizer = self._make()
         self.optimizer.load_state_dict(state["polish_optimizer"])
+
+
+class _GaussNewtonPolisher:
+    """The Levenberg-Marquardt finish's state between steps: its damping (a checkpoint
+    carries it, so a resumed finish takes the straight run's steps)."""
+
+    def __init__(self):
+        self.method = LevenbergMarquardt()
+
+    def state_dict(self) -> dict:
+        return {"damping": torch.tensor(self.method.damping, dtype=torch.float64)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.method.damping = float(state["damping"])
 
 
 def all_finite(tensors) -> bool:

@@ -47,7 +47,8 @@ class Preset:
     ``polish_iterations``: the last iterations are an L-BFGS finish
     (:mod:`pinn.finish`) with ``polish_history`` pairs, in ``polish_dtype`` (None: the
     training's), on a collocation draw renewed every ``polish_resample`` iterations (0:
-    one draw).
+    one draw); ``polish_method`` "lbfgs", or "gauss_newton" for Levenberg-Marquardt steps
+    on the loss's residual vector (:mod:`pinn.gauss_newton`; not in a recipe yet).
 
     Methods, each off by default:
 
@@ -83,6 +84,7 @@ class Preset:
     mirror_form: str = "average"
     polish_dtype: str | None = None
     polish_resample: int = 0
+    polish_method: str = "lbfgs"
     optimizer: str = "adam"
     soap_precondition_every: int = 10
     residual_scaling: str = "global"
@@ -105,7 +107,7 @@ class Preset:
 #: Preset fields added after runs were first recorded: :meth:`Budget.settings` records
 #: them only when they differ from their defaults, so that older runs keep their keys.
 RECORDED_WHEN_SET = ("optimizer", "soap_precondition_every", "residual_scaling", "data_discrepancy",
-                     "discrepancy_every", "discrepancy_band", "mirror_form", "walls")
+                     "discrepancy_every", "discrepancy_band", "mirror_form", "walls", "polish_method")
 #: Entries every run's record has carried since the first runs and that no longer vary:
 #: the network's softplus temperature output (the log form was measured and deleted,
 #: docs/methods.md#logtheta). Recorded so that the committed runs keep their keys.

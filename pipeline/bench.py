@@ -129,6 +129,38 @@ def measure(points: int = 4096, dtype: str = "float32", scene_name: str = "pipe"
     }
 
 
+def measure_finish(points: int = 2048, threads: tuple[int, ...] = (1, 2), cg_iterations: int = 10,
+                   scene_name: str = "pipe", seed: int = 0) -> dict:
+    """The Gauss-Newton finish's cost (:mod:`pinn.gauss_newton`) on the 5 x 60 network in
+    float64: one conjugate-gradient iteration (a JVP and a VJP over every row) and one
+    Levenberg-Marquardt step of ``cg_iterations`` of them, at m = 4 ``points`` + 4 x 640
+    rows (the loss's residual vector, :func:`pinn.losses.residual_vector`), at each
+    thread count of ``threads``."""
+    from pinn import gauss_newton
+    from pinn.losses import residual_vector
+
+    scene = load_scene(scene_name)
+    problem = _problem(scene, points, torch.float64, seed)
+    model = GranularPINN.for_scene(scene, generator=torch.Generator().manual_seed(seed)).double()
+    theta, r, _ = gauss_newton.residual_function(
+        model, lambda m: residual_vector(m, problem, problem.collocation, 0.5, jet_residuals))
+    saved = torch.get_num_threads()
+    rows, timings = int(r(theta).numel()), {}
+    try:
+        for count in threads:
+            torch.set_num_threads(count)
+            gauss_newton.lm_direction(r, theta, 1e-3, iterations=1)  # warm-up
+            started = time.perf_counter()
+            _, _, used = gauss_newton.lm_direction(r, theta, 1e-3, iterations=cg_iterations, tolerance=0.0)
+            elapsed = time.perf_counter() - started
+            timings[str(count)] = {"lm_step_s": round(elapsed, 2), "cg_iteration_ms": round(1e3 * elapsed / used, 1),
+                                   "cg_iterations": used}
+    finally:
+        torch.set_num_threads(saved)
+    return {"bench": "gauss-newton finish", "rows": rows, "parameters": int(theta.numel()), "dtype": "float64",
+            "threads": timings, "torch": torch.__version__}
+
+
 def pinn_main(args) -> int:
     """Adapter for ``pipeline bench pinn [--points N] [--dtype float32|float64] [--threads N]
     [--mirror off|average|even]``."""
@@ -139,6 +171,9 @@ def pinn_main(args) -> int:
         raise BadInput(f"--threads {args.threads}: must be at least 1")
 
     torch.set_num_threads(pick_threads(getattr(args, "threads", None)))
+    if getattr(args, "finish", False):
+        print(json.dumps(measure_finish(points=int(args.points))))
+        return 0
     compiled = os.environ.get("GRANULAR_PINN_BENCH_COMPILE", "1") != "0"
     print(json.dumps(measure(points=int(args.points), dtype=str(args.dtype), compiled=compiled,
                              mirror=getattr(args, "mirror", "off"))))

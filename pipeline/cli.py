@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     bench.add_argument("--threads", type=int, default=None,
                        help="pinn: torch threads (default: as training picks them)")
+    bench.add_argument("--finish", action="store_true",
+                       help="pinn: the Gauss-Newton finish's cost per CG iteration and per Levenberg-Marquardt "
+                            "step at 1 and 2 threads, float64, m = 4 x --points + 2560 rows")
     bench.add_argument("--mirror", choices=BENCH_MIRRORS, default="off",
                        help="pinn: the network's mirror symmetry (two-pass average, or one even pass)")
     return parser

@@ -4,13 +4,13 @@ the dense normal equations, and the PINN's own weighted loss."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
+from _problems import small_problem
 from cfd.scene import load_scene
 from pinn import gauss_newton as gn
-from pinn.losses import TrainingProblem, loss_terms, residual_vector, weighted_total
+from pinn.losses import loss_terms, residual_vector, weighted_total
 from pinn.network import GranularPINN
 
 SCENE = load_scene("pipe")
@@ -21,20 +21,8 @@ def small_pinn(seed: int = 0) -> GranularPINN:
                                   hidden_width=6).double()
 
 
-def small_problem(collocation: int, probes: int = 12, seed: int = 0) -> TrainingProblem:
-    rng = np.random.default_rng(seed)
-
-    def uniform(n):
-        return np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(0.0, 0.84, n)], axis=1)
-
-    points = uniform(probes)
-    core = 1.0 - (points[:, 0] / 0.06) ** 2
-    values = np.stack([np.zeros(probes), 2.0 * core, 0.1 + 0.3 * core, 1e-3 + 0.05 * (1.0 - core)], axis=1)
-    return TrainingProblem.from_arrays(SCENE, uniform(collocation), points, values, dtype=torch.float64)
-
-
 def pinn_residuals(collocation: int, w_data: float = 0.4, walls: bool = False):
-    model, problem = small_pinn(), small_problem(collocation)
+    model, problem = small_pinn(), small_problem(collocation=collocation, probes=12)
     problem = problem.with_walls() if walls else problem
     return model, problem, gn.residual_function(model, lambda m: residual_vector(m, problem, problem.collocation,
                                                                                w_data))
@@ -95,3 +83,13 @@ def test_matrix_free_cg_gives_the_dense_step_and_a_step_lowers_the_loss():
     after = residual_vector(model, problem, problem.collocation, 0.4)
     assert float(after @ after) < 0.5 * start
     assert torch.equal(torch.cat([p.detach().reshape(-1) for p in model.parameters()]), theta)
+
+
+def test_the_finish_benchmark_counts_its_rows_and_parameters():
+    """`pipeline bench pinn --finish` on the real 5 x 60 network: m = 4 points + 4 x 640
+    probe rows, P = 15,064, one timing per thread count asked for."""
+    from pipeline.bench import PROBES, measure_finish
+
+    report = measure_finish(points=8, threads=(1,), cg_iterations=1)
+    assert (report["rows"], report["parameters"]) == (4 * 8 + 4 * PROBES, 15064)
+    assert set(report["threads"]) == {"1"} and report["threads"]["1"]["cg_iterations"] == 1

@@ -14,6 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from _problems import small_problem
 from cfd.scene import load_scene
 from pinn import finish, jets, losses, network, recipes, training, weighting
 from pinn.losses import TrainingProblem
@@ -24,18 +25,6 @@ from pinn.training import build_model, train
 from pinn.weighting import GradientNormBalance
 
 SCENE = load_scene("pipe")
-
-
-def small_problem(seed: int = 0, collocation: int = 300, probes: int = 40) -> TrainingProblem:
-    rng = np.random.default_rng(seed)
-
-    def uniform(n):
-        return np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(0.0, 0.84, n)], axis=1)
-
-    points = uniform(probes)
-    core = 1.0 - (points[:, 0] / 0.06) ** 2
-    values = np.stack([np.zeros(probes), 2.0 * core, 0.1 + 0.3 * core, 1e-3 + 0.05 * (1.0 - core)], axis=1)
-    return TrainingProblem.from_arrays(SCENE, uniform(collocation), points, values, dtype=torch.float64)
 
 
 def small_model(preset: Preset, problem: TrainingProblem, seed: int = 0) -> GranularPINN:
@@ -299,6 +288,39 @@ def test_float64_polish_promotes_resamples_and_resumes_exactly(monkeypatch):
     # the prediction runs in the weights' precision from float32 points
     values = training.predict(straight, problem.collocation[:5])
     assert values["u_z"].dtype == np.float64
+
+
+def test_the_gauss_newton_finish_lowers_the_loss_on_its_points_and_resumes_exactly(monkeypatch):
+    """Levenberg-Marquardt steps in place of L-BFGS over the last 6 of 30 steps: another
+    trajectory, every finish step's loss below the one before it (a step is taken only
+    when it lowers the loss, and the draw is fixed), and a checkpoint inside the finish
+    carries its damping, so a resumed run ends on the straight run's weights bit for bit."""
+    preset = Preset("lm64", 2e-3, batch_size=48, polish_iterations=6, polish_dtype="float64",
+                    polish_method="gauss_newton")
+    lbfgs = dataclasses.replace(preset, name="lbfgs64", polish_method="lbfgs")
+    problem = small_problem(probes=12)
+    other, _ = run(lbfgs, monkeypatch, problem=problem)
+    straight, result = run(preset, monkeypatch, problem=problem)
+    assert not same_weights(other, straight)
+    finish = result.state["history"]["log"]["loss"][24:]
+    assert all(after <= before for before, after in zip(finish, finish[1:])) and finish[-1] < finish[0]
+
+    saved = []
+    run(preset, monkeypatch, problem=problem, stop_after=27, checkpoint=lambda s: saved.append(copy.deepcopy(s)))
+    assert "damping" in saved[-1]["polish_optimizer"]
+    resumed = small_model(preset, problem, seed=5)
+    budget = Budget("test", preset.name, iterations=30, checkpoint_every=3, monitor_seconds=1e9, log_every=1)
+    train(resumed, problem, budget, seed=2, state=saved[-1], progress=False)
+    assert same_weights(straight, resumed)
+
+
+def test_the_gauss_newton_finish_is_recorded_only_when_on_and_refuses_other_weightings(monkeypatch):
+    off = dataclasses.replace(recipes.BUDGETS["default"], name="t-off")
+    assert "polish_method" not in off.settings()["preset"]
+    for changes in ({"loss_balance": "gradient_norm"}, {"data_discrepancy": True}):
+        bad = dataclasses.replace(BASE, name="bad", polish_iterations=3, polish_method="gauss_newton", **changes)
+        with pytest.raises(ValueError, match="Gauss-Newton finish"):
+            run(bad, monkeypatch)
 
 
 def test_variant_presets_are_fast_with_one_method_on():
