@@ -188,6 +188,7 @@ class _Run:
         self.sampler = CollocationSampler(problem, self.batch)
         self.step, self.lr_factor, self.wall_offset, self.failures = 0, 1.0, 0.0, 0
         self.history = new_history()
+        self.last_good: dict | None = None  # the snapshot a non-finite step restores (train sets it)
         self.started = time.perf_counter()
 
     def restore(self, state: dict) -> None:

@@ -13,9 +13,11 @@ interpolant a user with the probes would reach for, with one method per probe la
   missing): ``scipy.interpolate.RBFInterpolator(..., kernel="thin_plate_spline")``
   with no smoothing, so it passes through every probe, in scaled coordinates
   ``(x / W, z / H)``, W and H the domain's width and height between the reference
-  grid's outermost cell faces: the domain becomes a unit square. In metres, or with
-  one scale for both axes (which a thin-plate spline does not see), the spline on
-  ``pipe``'s random640 scores eps_s about five times worse. Each of u_x, u_z, eps_s,
+  grid's outermost cell faces: the domain becomes a unit square. The scaling is the
+  one held-out probes choose: leaving out each eighth of a random640 set in turn, the
+  spline in metres (or any one scale for both axes) misses the left-out probes by more
+  in every quantity, on all three seeds' sets (``python -m experiments.baseline_scaling``;
+  no reference field enters it). Each of u_x, u_z, eps_s,
   theta_s is interpolated on its own (one linear system, one right-hand side each).
 
 Noisy probes are interpolated as given: that is what a user has. The spline can

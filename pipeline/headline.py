@@ -18,10 +18,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -277,22 +275,14 @@ def render(text: str, results: Path) -> str:
 
 
 def write(path: Path, results: Path) -> bool:
-    """Rewrite the generated blocks of ``path`` in place, atomically (a temporary file in
-    the same directory, then a rename); True if anything changed."""
+    """Rewrite the generated blocks of ``path`` in place, atomically
+    (:func:`pipeline.io.write_bytes_atomic`); True if anything changed."""
     path = Path(path)
     old = path.read_text()
     new = render(old, results)
     if new == old:
         return False
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w") as stream:
-            stream.write(new)
-        os.chmod(temporary, path.stat().st_mode & 0o777)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    io.write_bytes_atomic(new.encode(), path)
     return True
 
 

@@ -113,10 +113,11 @@ def pick_threads(threads: int | None = None) -> int:
     core when no other process is running on the machine, and one when others are.
 
     Two threads are faster alone and slower beside one busy process, since OpenMP
-    threads that share a core spin-wait on each other (docs/cost.md#threads). Others are counted from the
-    instantaneous number of running tasks (/proc/loadavg, less this process; the
-    median of five looks 0.1 s apart), not from the 1-minute load average, which
-    still counts this process's own CFD stage after ``run all`` has finished it.
+    threads that share a core spin-wait on each other (docs/cost.md#threads). Others
+    are counted from the instantaneous number of running tasks (/proc/loadavg, less
+    this process; the median of five looks 0.1 s apart), not from the 1-minute load
+    average, which still counts this process's own CFD stage after ``run all`` has
+    finished it.
     Where /proc is absent, the load average (>= 1: busy) decides.
     """
     if threads is None:
